@@ -1,0 +1,1 @@
+"""The ``drivefx`` command line (click + rich)."""

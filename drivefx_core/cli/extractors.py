@@ -1,0 +1,156 @@
+"""``drivefx list-extractors``, ``drivefx describe`` and ``drivefx plugins``."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import click
+import gymnasium as gym
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from drivefx_core.errors import DrivefxError
+from drivefx_core.extractor import DrivefxExtractor
+from drivefx_core.introspect import count_parameters, flops_per_observation, human
+from drivefx_core.registry import get_registry
+from drivefx_core.spec import ExtractorSpec
+from drivefx_core.weights import candidate_files
+
+
+def _space(stack: int, size: int) -> gym.spaces.Box:
+    return gym.spaces.Box(0, 255, (stack, size, size), np.uint8)
+
+
+def _row(spec: ExtractorSpec) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "name": spec.name,
+        "family": spec.family,
+        "plugin": spec.plugin,
+        "distribution": spec.distribution,
+        "version": spec.version,
+        "params": None,
+        "pretrained": spec.pretrained.tag if spec.pretrained else None,
+        "adapter": spec.adapter.describe(),
+        "summary": spec.summary,
+        "status": "ok",
+    }
+    try:
+        row["params"] = count_parameters(DrivefxExtractor(_space(1, 150), extractor=spec.name))[0]
+    except Exception as exc:  # a plugin's factory bug must not hide the others
+        row["status"] = f"build error: {type(exc).__name__}: {exc}"
+    return row
+
+
+def extractor_rows(pattern: str = "*") -> list[dict[str, Any]]:
+    """Rows of ``list-extractors``: usable specs, then conflicts and broken plugins."""
+    import fnmatch
+
+    reg = get_registry()
+    rows = [_row(s) for s in reg.list(pattern)]
+    for name, plugins in sorted(reg.conflicts().items()):
+        if fnmatch.fnmatchcase(name, pattern):
+            rows.append(_problem(name, ", ".join(plugins), f"duplicate: registered by {' and '.join(plugins)}"))
+    for name, plugin in sorted(reg.broken_extractors().items()):
+        if fnmatch.fnmatchcase(name, pattern):
+            rows.append(_problem(name, plugin, "broken: plugin hook raised"))
+    for info in reg.plugins():
+        if info.broken and not info.extractors:
+            rows.append(_problem(f"{info.name}:*", info.name, f"broken: {info.error}"))
+    return rows
+
+
+def _problem(name: str, plugin: str, status: str) -> dict[str, Any]:
+    return {
+        "name": name, "family": "?", "plugin": plugin, "distribution": "", "version": "",
+        "params": None, "pretrained": None, "adapter": "", "summary": "", "status": status,
+    }
+
+
+@click.command("list-extractors")
+@click.argument("pattern", default="*")
+@click.option("--json", "as_json", is_flag=True, help="Print a JSON list instead of a table.")
+def list_extractors_command(pattern: str, as_json: bool) -> None:
+    """List registered extractors whose name matches PATTERN (fnmatch, e.g. 'sam*')."""
+    rows = extractor_rows(pattern)
+    if as_json:
+        click.echo(json.dumps(rows, indent=2))
+        return
+    table = Table(title=f"drivefx extractors ({pattern})")
+    for col in ("name", "family", "plugin", "params", "pretrained", "adapter", "summary"):
+        table.add_column(col, overflow="fold")
+    for r in rows:
+        ok = r["status"] == "ok"
+        plugin = f"{r['plugin']} ({r['distribution']} {r['version']})".strip() if ok else r["plugin"]
+        table.add_row(
+            r["name"] if ok else f"[red]{r['name']}[/red]",
+            r["family"],
+            plugin,
+            human(r["params"]) if r["params"] else "-",
+            r["pretrained"] or "-",
+            r["adapter"],
+            r["summary"] if ok else f"[red]{r['status']}[/red]",
+        )
+    Console().print(table)
+    if not rows:
+        click.echo(f"No extractor matches {pattern!r}; try `drivefx list-extractors`.")
+
+
+@click.command("describe")
+@click.argument("name")
+@click.option("--stack", default=1, show_default=True, help="Frames per observation.")
+@click.option("--size", default=150, show_default=True, help="Observation height and width.")
+@click.option("--pretrained", is_flag=True, help="Describe the pretrained variant (needs local weights).")
+def describe_command(name: str, stack: int, size: int, pretrained: bool) -> None:
+    """Show NAME's adapter pipeline, layers, parameters and FLOPs."""
+    spec = get_registry().get(name)
+    ext = DrivefxExtractor(_space(stack, size), extractor=spec.name, pretrained=pretrained)
+    total, trainable = count_parameters(ext)
+    flops = flops_per_observation(ext, (stack, size, size))
+    console = Console()
+    console.print(f"[bold]{spec.name}[/bold]  ({spec.family}; plugin {spec.plugin}, {spec.distribution} {spec.version})")
+    console.print(spec.summary)
+    console.print(f"\n[bold]Input[/bold] uint8 ({stack}, {size}, {size}); adapter:")
+    for i, step in enumerate(spec.adapter.steps(resize=False, normalise=ext.adapter.normalise), 1):
+        console.print(f"  {i}. {step}")
+    if spec.adapter.native_size:
+        console.print(f"  (resize=True would first resize to native {spec.adapter.native_size})")
+    table = Table(title="layers (top level)")
+    table.add_column("module")
+    table.add_column("type")
+    table.add_column("params", justify="right")
+    for part in ("backbone", "projection"):
+        mod = getattr(ext, part)
+        for child_name, child in (mod.named_children() if any(True for _ in mod.children()) else [("", mod)]):
+            table.add_row(f"{part}.{child_name}".rstrip("."), type(child).__name__, human(count_parameters(child)[0]))
+    console.print(table)
+    console.print(f"params: {total:,} ({trainable:,} trainable); FLOPs per observation: {human(flops)}")
+    console.print(f"features_dim: {ext.features_dim}")
+    if spec.options:
+        console.print("options: " + ", ".join(f"{k}={v!r}" for k, v in spec.options.items()))
+    if spec.pretrained:
+        files = ", ".join(str(p) for p in candidate_files(spec)) or "-"
+        console.print(f"pretrained: {spec.pretrained.tag} from {spec.pretrained.source}; looked for in: {files}")
+
+
+@click.command("plugins")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+def plugins_command(as_json: bool) -> None:
+    """List plugin distributions, their versions and hooks, and broken ones with their error."""
+    infos = get_registry().plugins()
+    if as_json:
+        click.echo(json.dumps([vars(i) | {"broken": i.broken} for i in infos], indent=2))
+        return
+    table = Table(title="drivefx plugins")
+    for col in ("plugin", "distribution", "version", "hooks", "extractors", "status"):
+        table.add_column(col, overflow="fold")
+    for i in infos:
+        table.add_row(
+            i.name, i.distribution, i.version, ", ".join(i.hooks), str(len(i.extractors)),
+            f"[red]broken: {i.error}[/red]" if i.broken else "ok",
+        )
+    Console().print(table)
+
+
+__all__ = ["DrivefxError", "describe_command", "list_extractors_command", "plugins_command"]

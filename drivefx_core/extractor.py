@@ -1,0 +1,238 @@
+"""The SB3 features extractor every drivefx backbone runs inside.
+
+``DrivefxExtractor`` is the one class SB3 sees (its import path is stable:
+saved models cloudpickle it in ``policy_kwargs``). It builds
+adapter -> backbone -> projection to ``features_dim`` from a registered name.
+
+Plain SB3 code needs only :func:`policy_kwargs`::
+
+    PPO("CnnPolicy", env, policy_kwargs=drivefx_core.policy_kwargs("resnet18", pretrained=True))
+"""
+
+from __future__ import annotations
+
+import contextvars
+import functools
+import os
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+from drivefx_core.adapters import InputAdapter
+from drivefx_core.errors import ConfigError, ObservationSpaceError
+from drivefx_core.norm import NORM_MODES, batchnorm_to_groupnorm, keep_batchnorm_in_eval
+from drivefx_core.registry import get_registry
+from drivefx_core.spec import BuildContext, ExtractorSpec
+from drivefx_core.weights import load_pretrained, locate_weights
+
+MIN_IMAGE_SIZE = 64
+MAX_CHANNELS = 16
+DEFAULT_FEATURES_DIM = 256
+# Identical policy and value heads for every extractor: SB3 would otherwise give
+# NatureCNN linear heads ([]) and every other extractor [64, 64].
+DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": [64, 64], "vf": [64, 64]}
+
+# Options handled by core for every extractor; the rest go to the spec's factory.
+CORE_OPTIONS = ("features_dim", "pretrained", "weights", "norm", "resize")
+
+_loading_saved_model = contextvars.ContextVar("drivefx_loading_saved_model", default=False)
+
+
+@contextmanager
+def loading_saved_model() -> Iterator[None]:
+    """Skip reading pretrained files while SB3 rebuilds a saved model.
+
+    The saved parameters replace them right after, so a model trained with
+    pretrained weights reloads on a machine that does not have the weights.
+    """
+    token = _loading_saved_model.set(True)
+    try:
+        yield
+    finally:
+        _loading_saved_model.reset(token)
+
+
+def check_image_space(space: gym.Space, name: str = "extractor") -> tuple[int, int, int]:
+    """``(C, H, W)`` of a uint8 channel-first image space, or an :class:`ObservationSpaceError`."""
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 3:
+        raise ObservationSpaceError(
+            f"{name} needs a 3-D image Box (C, H, W), got {space}; use an image observation "
+            "(drivefx scenarios give Box(0, 255, (stack, 150, 150), uint8))."
+        )
+    if space.dtype != np.uint8 or np.any(space.low != 0) or np.any(space.high != 255):
+        raise ObservationSpaceError(
+            f"{name} needs a uint8 image space with bounds [0, 255], got dtype {space.dtype}; "
+            "keep observations as uint8 images (SB3 scales them to [0, 1])."
+        )
+    c, h, w = space.shape
+    if c > MAX_CHANNELS and w <= MAX_CHANNELS:
+        raise ObservationSpaceError(
+            f"{name} needs channel-first (C, H, W) images, got {space.shape}, which looks "
+            "channel-last; wrap the env in VecTransposeImage or transpose the observation."
+        )
+    if c > MAX_CHANNELS:
+        raise ObservationSpaceError(
+            f"{name} accepts at most {MAX_CHANNELS} channels (a frame stack), got {c}."
+        )
+    if h < MIN_IMAGE_SIZE or w < MIN_IMAGE_SIZE:
+        raise ObservationSpaceError(
+            f"{name} needs images of at least {MIN_IMAGE_SIZE}x{MIN_IMAGE_SIZE}, got {h}x{w}; "
+            "render larger observations."
+        )
+    return int(c), int(h), int(w)
+
+
+def split_options(spec: ExtractorSpec, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """Validate ``kwargs`` against ``spec`` and return the factory's options."""
+    factory_opts = {k: v for k, v in kwargs.items() if k not in CORE_OPTIONS}
+    unknown = sorted(set(factory_opts) - set(spec.options))
+    if unknown:
+        accepted = ", ".join(list(CORE_OPTIONS) + sorted(spec.options)) or "none"
+        raise ConfigError(
+            f"extractor {spec.name!r} has no option {unknown[0]!r}; accepted options: {accepted}."
+        )
+    norm = kwargs.get("norm", "freeze")
+    if norm not in NORM_MODES:
+        raise ConfigError(
+            f"norm={norm!r} is not a BatchNorm mode; use one of {', '.join(NORM_MODES)}."
+        )
+    fd = kwargs.get("features_dim", DEFAULT_FEATURES_DIM)
+    if not isinstance(fd, int) or isinstance(fd, bool) or fd < 1:
+        raise ConfigError(f"features_dim must be a positive integer, got {fd!r}.")
+    if (kwargs.get("pretrained") or kwargs.get("weights")) and spec.pretrained is None:
+        raise ConfigError(
+            f"extractor {spec.name!r} has no pretrained weights; drop pretrained/weights."
+        )
+    return {**spec.options, **factory_opts}
+
+
+def _is_sb3_reinit(fn: Any) -> bool:
+    # ActorCriticPolicy._build does module.apply(partial(self.init_weights, gain=...))
+    return isinstance(fn, functools.partial) and fn.func is BasePolicy.init_weights
+
+
+class DrivefxExtractor(BaseFeaturesExtractor):
+    """Adapter -> registered backbone -> projection to ``features_dim``.
+
+    :param observation_space: a uint8 channel-first image Box (C, H, W), C <= 16, H, W >= 64.
+    :param extractor: a registered extractor name (``drivefx list-extractors``).
+    :param features_dim: size of the features handed to the policy and value heads.
+    :param pretrained: load the spec's pretrained weights (never downloaded; see ``weights``).
+    :param weights: explicit local weights file (safetensors or torch state dict); implies pretrained.
+    :param norm: BatchNorm handling, ``freeze`` | ``train`` | ``group`` (see :mod:`drivefx_core.norm`).
+    :param resize: resize frames to the backbone's native size first.
+    :param options: the backbone's own options (``drivefx describe NAME`` lists them).
+
+    Pretrained parameters survive PPO's ``ortho_init``: SB3's re-initialisation
+    is applied to the projection only, never to a pretrained backbone.
+    """
+
+    def __init__(
+        self,
+        observation_space: gym.spaces.Box,
+        extractor: str = "nature_cnn",
+        features_dim: int = DEFAULT_FEATURES_DIM,
+        pretrained: bool = False,
+        weights: str | os.PathLike | None = None,
+        norm: str = "freeze",
+        resize: bool = False,
+        **options: Any,
+    ) -> None:
+        spec = get_registry().get(extractor)
+        c, h, w = check_image_space(observation_space, f"extractor {spec.name!r}")
+        factory_opts = split_options(
+            spec,
+            dict(options, features_dim=features_dim, norm=norm, pretrained=pretrained, weights=weights),
+        )
+        super().__init__(observation_space, features_dim)
+        self.spec_name = spec.name
+        self.norm = norm
+        self.pretrained = bool(pretrained or weights)
+        normalise = spec.pretrained.grey_stats if self.pretrained and spec.pretrained else None
+        self.adapter = InputAdapter(spec.adapter, c, resize=resize, normalise=normalise)
+        bh, bw = self.adapter.output_hw(h, w)
+        ctx = BuildContext(self.adapter.out_channels, bh, bw, features_dim)
+        self.backbone = spec.factory(ctx, **factory_opts)
+        self.weights_file: str | None = None
+        if self.pretrained and not _loading_saved_model.get():
+            path = locate_weights(spec, weights)
+            load_pretrained(self.backbone, spec, self.adapter.out_channels, path)
+            self.weights_file = str(path)
+        if norm == "group":
+            batchnorm_to_groupnorm(self.backbone)
+        self.flatten = nn.Flatten()
+        with torch.no_grad():
+            was_training = self.backbone.training
+            self.backbone.eval()  # BatchNorm must not see the sizing sample
+            sample = torch.as_tensor(observation_space.sample()[None]).float() / 255.0
+            n_flat = self.flatten(self.backbone(self.adapter(sample))).shape[1]
+            self.backbone.train(was_training)
+        if spec.owns_projection:
+            if n_flat != features_dim:
+                raise ConfigError(
+                    f"extractor {spec.name!r} produced {n_flat} features, not features_dim="
+                    f"{features_dim}; its factory must honour ctx.features_dim."
+                )
+            self.projection: nn.Module = nn.Identity()
+        else:
+            self.projection = nn.Sequential(nn.Linear(n_flat, features_dim), nn.ReLU())
+        self.train(self.training)
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return self.projection(self.flatten(self.backbone(self.adapter(observations))))
+
+    def train(self, mode: bool = True) -> DrivefxExtractor:
+        super().train(mode)
+        if self.norm == "freeze":
+            keep_batchnorm_in_eval(self.backbone)
+        return self
+
+    def apply(self, fn):  # noqa: ANN001 - nn.Module signature
+        if self.pretrained and _is_sb3_reinit(fn):
+            # SB3's ortho_init would overwrite the pretrained backbone: re-init the rest only.
+            self.projection.apply(fn)
+            fn(self)
+            return self
+        return super().apply(fn)
+
+
+def policy_kwargs(
+    extractor: str,
+    *,
+    features_dim: int = DEFAULT_FEATURES_DIM,
+    net_arch: Any = None,
+    **extractor_kwargs: Any,
+) -> dict[str, Any]:
+    """``policy_kwargs`` for SB3 (PPO, A2C...) that plug in a drivefx extractor.
+
+    Validates the name and the options now, so mistakes surface before any
+    environment or model is built. Policy and value heads are pinned to
+    ``net_arch`` (default ``dict(pi=[64, 64], vf=[64, 64])``) for every extractor.
+    """
+    spec = get_registry().get(extractor)
+    split_options(spec, dict(extractor_kwargs, features_dim=features_dim))
+    return {
+        "features_extractor_class": DrivefxExtractor,
+        "features_extractor_kwargs": dict(
+            extractor=spec.name, features_dim=features_dim, **extractor_kwargs
+        ),
+        "net_arch": dict(DEFAULT_NET_ARCH) if net_arch is None else net_arch,
+    }
+
+
+def build_extractor(
+    extractor: str,
+    observation_space: gym.spaces.Box | None = None,
+    **kwargs: Any,
+) -> DrivefxExtractor:
+    """Build a :class:`DrivefxExtractor` outside SB3 (default space: the paper's (1, 150, 150))."""
+    if observation_space is None:
+        observation_space = gym.spaces.Box(0, 255, (1, 150, 150), np.uint8)
+    return DrivefxExtractor(observation_space, extractor=extractor, **kwargs)
