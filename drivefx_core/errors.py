@@ -49,3 +49,7 @@ def did_you_mean(name: str, choices: Iterable[str], n: int = 3) -> str:
     """Return ``" Did you mean: a, b?"`` for close matches of ``name``, or ``""``."""
     matches = difflib.get_close_matches(name, list(choices), n=n, cutoff=0.5)
     return f" Did you mean: {', '.join(matches)}?" if matches else ""
+
+
+class UnknownScenarioError(UnknownNameError):
+    """A scenario name that drivefx does not define."""

@@ -18,7 +18,6 @@ import importlib.metadata as md
 import os
 import re
 import threading
-import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -285,7 +284,3 @@ def get_spec(name: str) -> ExtractorSpec:
     """Shortcut for ``get_registry().get(name)``."""
     return get_registry().get(name)
 
-
-def format_exception(exc: BaseException) -> str:
-    """Traceback text of ``exc``, for ``drivefx plugins --verbose``."""
-    return "".join(traceback.format_exception(exc))

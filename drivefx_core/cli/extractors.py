@@ -11,7 +11,6 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from drivefx_core.errors import DrivefxError
 from drivefx_core.extractor import DrivefxExtractor
 from drivefx_core.introspect import count_parameters, flops_per_observation, human
 from drivefx_core.registry import get_registry
@@ -152,5 +151,3 @@ def plugins_command(as_json: bool) -> None:
         )
     Console().print(table)
 
-
-__all__ = ["DrivefxError", "describe_command", "list_extractors_command", "plugins_command"]

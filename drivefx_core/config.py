@@ -1,0 +1,684 @@
+"""The experiment configuration: defaults, files, ``--set`` overrides, validation.
+
+A :class:`Config` has one dataclass per section (``env``, ``extractor``,
+``extractors``, ``policy``, ``ppo``, ``train``, ``eval``, ``study``). Values come,
+later winning, from: the defaults (SB3's PPO defaults for ``ppo``), a TOML or
+YAML file (``--config FILE``), ``--set key=value`` overrides, and the dedicated
+command-line flags (``--steps``, ``--scenario``, ``--seeds``...).
+
+Every problem is a one-line :class:`~drivefx_core.errors.ConfigError` raised
+before anything trains. ``docs/configuration.md`` lists every key.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import inspect
+import math
+import os
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from drivefx_core.errors import ConfigError, did_you_mean
+
+PAPER_EXTRACTORS: tuple[str, ...] = ("sam_msnet", "mobilenet_v3_small", "squeezenet1_1", "resnet18")
+
+# Training env i of trial seed s is seeded TRAIN_SEED_STRIDE * s + i; evaluation
+# episode j uses eval.first_seed + j (>= EVAL_SEED_FLOOR): the two never overlap.
+TRAIN_SEED_STRIDE = 1000
+MAX_TRIAL_SEED = 999
+EVAL_SEED_FLOOR = 1_000_000
+
+
+# -- sections ----------------------------------------------------------------
+
+
+@dataclass
+class EnvConfig:
+    """The driving scenario and its options (passed to ``make_env``/``make_vec_env``)."""
+
+    scenario: str = "paper"
+    stack_size: int | None = None  # None: the scenario's default (1 grey frame)
+    config: dict[str, Any] = field(default_factory=dict)  # highway-env config overrides
+
+
+@dataclass
+class ExtractorConfig:
+    """Options given to every extractor (``policy_kwargs(name, **these)``)."""
+
+    features_dim: int = 256
+    pretrained: bool = False
+    weights: str | None = None
+    norm: str = "freeze"
+    resize: bool = False
+    options: dict[str, Any] = field(default_factory=dict)  # backbone options for all extractors
+
+
+@dataclass
+class PolicyConfig:
+    """Policy/value heads, identical for every extractor."""
+
+    pi: list[int] = field(default_factory=lambda: [64, 64])
+    vf: list[int] = field(default_factory=lambda: [64, 64])
+
+
+@dataclass
+class PPOConfig:
+    """SB3 PPO keyword arguments; the defaults are SB3's own (checked by a test)."""
+
+    learning_rate: float = 3e-4
+    n_steps: int = 2048
+    batch_size: int = 64
+    n_epochs: int = 10
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    clip_range_vf: float | None = None
+    normalize_advantage: bool = True
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    use_sde: bool = False
+    sde_sample_freq: int = -1
+    target_kl: float | None = None
+    stats_window_size: int = 100
+    device: str = "auto"
+
+
+@dataclass
+class TrainConfig:
+    steps: int = 100_000
+    n_envs: int = 1
+    checkpoint_freq: int = 10_000  # env steps between checkpoints; 0 = none
+    keep_checkpoints: int = 2
+    progress: bool = True  # rich progress bar (only on a terminal)
+    torch_threads: int = 0  # 0 = torch's default
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 10  # final evaluation (the paper averages 10 races)
+    freq: int = 10_000  # env steps between periodic evaluations; 0 = none
+    periodic_episodes: int = 5
+    first_seed: int = EVAL_SEED_FLOOR
+    deterministic: bool = True
+
+
+@dataclass
+class StudyConfig:
+    extractors: list[str] = field(default_factory=lambda: list(PAPER_EXTRACTORS))
+    seeds: int = 3
+    first_seed: int = 0
+    pretrained: bool = False
+
+
+SECTIONS: dict[str, type] = {
+    "env": EnvConfig,
+    "extractor": ExtractorConfig,
+    "policy": PolicyConfig,
+    "ppo": PPOConfig,
+    "train": TrainConfig,
+    "eval": EvalConfig,
+    "study": StudyConfig,
+}
+ALL_SECTIONS = (*SECTIONS, "extractors")
+
+# Keys that change nothing a trial computes: left out of fingerprints.
+COSMETIC_KEYS = {
+    "train": ("checkpoint_freq", "keep_checkpoints", "progress", "torch_threads"),
+}
+
+# PPO keywords drivefx sets itself, with where the user sets them instead.
+RESERVED_PPO = {
+    "policy": "drivefx always uses 'CnnPolicy'",
+    "env": "set the scenario with --scenario or env.scenario",
+    "policy_kwargs": "set extractor.* / extractors.<name>.* and policy.pi / policy.vf",
+    "seed": "use --seed / --seeds (study.first_seed)",
+    "tensorboard_log": "logs always go to the trial folder",
+    "verbose": "drivefx logs to progress.csv and TensorBoard",
+    "rollout_buffer_class": "not configurable from a file",
+    "rollout_buffer_kwargs": "not configurable from a file",
+    "_init_setup_model": "internal to SB3",
+}
+
+
+def ppo_signature() -> dict[str, inspect.Parameter]:
+    """The keyword parameters of the installed ``PPO.__init__``."""
+    from stable_baselines3 import PPO
+
+    return {k: v for k, v in inspect.signature(PPO.__init__).parameters.items() if k != "self"}
+
+
+# -- value parsing ------------------------------------------------------------
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: a TOML literal (``1e-4``, ``true``, ``[64, 64]``, ``"x"``), else YAML
+    (``null``, ``{a: 1}``, bare words), else the text itself."""
+    text = text.strip()
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        pass
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def _split_key(key: str) -> list[str]:
+    parts = key.strip().split(".")
+    if not key.strip() or any(not p for p in parts):
+        raise ConfigError(f"--set key {key!r} is not a dotted key; write e.g. ppo.learning_rate=1e-4.")
+    if parts[0] == "extractors":
+        # extractors.<name>.<option>: extractor names may contain dots (timm/...)
+        if len(parts) < 3:
+            raise ConfigError(
+                f"--set key {key!r} needs an extractor and an option: extractors.<name>.<option>=VALUE."
+            )
+        return ["extractors", ".".join(parts[1:-1]), parts[-1]]
+    return parts
+
+
+def parse_sets(items: Sequence[str]) -> dict[str, Any]:
+    """``["ppo.n_steps=256", "env.config.duration=20"]`` -> a nested dict."""
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(
+                f"--set {item!r} has no '='; write KEY=VALUE, e.g. --set ppo.learning_rate=1e-4."
+            )
+        key, _, raw = item.partition("=")
+        set_dotted(out, _split_key(key), parse_value(raw))
+    return out
+
+
+def set_dotted(d: dict[str, Any], parts: Sequence[str], value: Any) -> None:
+    cur = d
+    for p in parts[:-1]:
+        nxt = cur.get(p)
+        if not isinstance(nxt, dict):
+            nxt = cur[p] = {}
+        cur = nxt
+    cur[parts[-1]] = value
+
+
+def deep_merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+    """``update`` over ``base``; nested mappings merge, everything else replaces."""
+    out = copy.deepcopy(dict(base))
+    for k, v in update.items():
+        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def normalise_overrides(overrides: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Python overrides as nested dicts; dotted keys (``{"ppo.n_steps": 64}``) are split."""
+    out: dict[str, Any] = {}
+    for key, value in (overrides or {}).items():
+        if isinstance(value, Mapping):
+            value = normalise_overrides(value) if "." not in key else dict(value)
+        if "." in key:
+            nested: dict[str, Any] = {}
+            set_dotted(nested, _split_key(key), value)
+            out = deep_merge(out, nested)
+        else:
+            out = deep_merge(out, {key: value})
+    return out
+
+
+def load_file(path: str | os.PathLike) -> dict[str, Any]:
+    """A TOML (``.toml``) or YAML (``.yaml``/``.yml``) config file as a dict."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {str(p)!r} does not exist or is not a file.")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"config file {str(p)!r} cannot be read: {exc.strerror}.") from None
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".toml":
+            data = tomllib.loads(text)
+        elif suffix in (".yaml", ".yml"):
+            data = yaml.safe_load(text)
+        else:
+            try:
+                data = tomllib.loads(text)
+            except tomllib.TOMLDecodeError:
+                data = yaml.safe_load(text)
+    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(f"config file {str(p)!r} is not valid {suffix.lstrip('.') or 'TOML/YAML'}: {first}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(p)!r} must hold a table of sections, got {type(data).__name__}.")
+    return data
+
+
+# -- type and range checks ---------------------------------------------------
+
+
+def _type_name(v: Any) -> str:
+    return "null" if v is None else type(v).__name__
+
+
+def _as_int(key: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        if isinstance(v, float) and v.is_integer() and abs(v) < 2**53:
+            return int(v)
+        raise ConfigError(f"{key} must be an integer, got {v!r} ({_type_name(v)}).")
+    return v
+
+
+def _as_float(key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{key} must be a number, got {v!r} ({_type_name(v)}).")
+    f = float(v)
+    if not math.isfinite(f):
+        raise ConfigError(f"{key} must be finite, got {v!r}.")
+    return f
+
+
+def _as_bool(key: str, v: Any) -> bool:
+    if not isinstance(v, bool):
+        raise ConfigError(f"{key} must be true or false, got {v!r} ({_type_name(v)}).")
+    return v
+
+
+def _as_str(key: str, v: Any) -> str:
+    if not isinstance(v, str) or not v:
+        raise ConfigError(f"{key} must be a non-empty string, got {v!r} ({_type_name(v)}).")
+    return v
+
+
+def _as_int_list(key: str, v: Any, *, allow_empty: bool = True) -> list[int]:
+    if isinstance(v, int) and not isinstance(v, bool):
+        v = [v]
+    if not isinstance(v, (list, tuple)):
+        raise ConfigError(f"{key} must be a list of integers such as [64, 64], got {v!r}.")
+    out = [_as_int(f"{key}[{i}]", x) for i, x in enumerate(v)]
+    if not allow_empty and not out:
+        raise ConfigError(f"{key} must not be empty.")
+    if any(x < 1 for x in out):
+        raise ConfigError(f"{key} must hold positive layer sizes, got {v!r}.")
+    return out
+
+
+def _as_dict(key: str, v: Any) -> dict[str, Any]:
+    if not isinstance(v, Mapping):
+        raise ConfigError(f"{key} must be a table of keys, got {v!r} ({_type_name(v)}).")
+    return dict(v)
+
+
+def _as_str_list(key: str, v: Any) -> list[str]:
+    if isinstance(v, str):
+        v = [v]
+    if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) and x for x in v):
+        raise ConfigError(f"{key} must be a list of extractor names, got {v!r}.")
+    return list(v)
+
+
+def _opt(conv):
+    def inner(key: str, v: Any):
+        return None if v is None else conv(key, v)
+
+    return inner
+
+
+def _check(cond: bool, key: str, rule: str, v: Any) -> None:
+    if not cond:
+        raise ConfigError(f"{key} must be {rule}, got {v!r}.")
+
+
+def _device(key: str, v: Any) -> str:
+    v = _as_str(key, v)
+    if v == "auto":
+        return v
+    import torch
+
+    try:
+        torch.device(v)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"{key} must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {v!r}.") from None
+    return v
+
+
+_CONVERTERS: dict[str, dict[str, Any]] = {
+    "env": {"scenario": _as_str, "stack_size": _opt(_as_int), "config": _as_dict},
+    "extractor": {
+        "features_dim": _as_int,
+        "pretrained": _as_bool,
+        "weights": _opt(_as_str),
+        "norm": _as_str,
+        "resize": _as_bool,
+        "options": _as_dict,
+    },
+    "policy": {"pi": _as_int_list, "vf": _as_int_list},
+    "ppo": {
+        "learning_rate": _as_float,
+        "n_steps": _as_int,
+        "batch_size": _as_int,
+        "n_epochs": _as_int,
+        "gamma": _as_float,
+        "gae_lambda": _as_float,
+        "clip_range": _as_float,
+        "clip_range_vf": _opt(_as_float),
+        "normalize_advantage": _as_bool,
+        "ent_coef": _as_float,
+        "vf_coef": _as_float,
+        "max_grad_norm": _as_float,
+        "use_sde": _as_bool,
+        "sde_sample_freq": _as_int,
+        "target_kl": _opt(_as_float),
+        "stats_window_size": _as_int,
+        "device": _device,
+    },
+    "train": {
+        "steps": _as_int,
+        "n_envs": _as_int,
+        "checkpoint_freq": _as_int,
+        "keep_checkpoints": _as_int,
+        "progress": _as_bool,
+        "torch_threads": _as_int,
+    },
+    "eval": {
+        "episodes": _as_int,
+        "freq": _as_int,
+        "periodic_episodes": _as_int,
+        "first_seed": _as_int,
+        "deterministic": _as_bool,
+    },
+    "study": {
+        "extractors": _as_str_list,
+        "seeds": _as_int,
+        "first_seed": _as_int,
+        "pretrained": _as_bool,
+    },
+}
+
+
+def _check_ranges(c: Config) -> None:
+    p, t, e, s = c.ppo, c.train, c.eval, c.study
+    _check(p.learning_rate > 0, "ppo.learning_rate", "> 0", p.learning_rate)
+    _check(p.n_steps >= 1, "ppo.n_steps", ">= 1", p.n_steps)
+    _check(p.batch_size >= 1, "ppo.batch_size", ">= 1", p.batch_size)
+    if p.normalize_advantage:
+        _check(
+            p.batch_size >= 2, "ppo.batch_size", ">= 2 when ppo.normalize_advantage is true (SB3)",
+            p.batch_size,
+        )
+    _check(p.n_epochs >= 1, "ppo.n_epochs", ">= 1", p.n_epochs)
+    _check(0 < p.gamma <= 1, "ppo.gamma", "in (0, 1]", p.gamma)
+    _check(0 <= p.gae_lambda <= 1, "ppo.gae_lambda", "in [0, 1]", p.gae_lambda)
+    _check(p.clip_range > 0, "ppo.clip_range", "> 0", p.clip_range)
+    if p.clip_range_vf is not None:
+        _check(p.clip_range_vf > 0, "ppo.clip_range_vf", "> 0 or null", p.clip_range_vf)
+    _check(p.ent_coef >= 0, "ppo.ent_coef", ">= 0", p.ent_coef)
+    _check(p.vf_coef >= 0, "ppo.vf_coef", ">= 0", p.vf_coef)
+    _check(p.max_grad_norm > 0, "ppo.max_grad_norm", "> 0", p.max_grad_norm)
+    _check(p.sde_sample_freq >= -1, "ppo.sde_sample_freq", ">= -1", p.sde_sample_freq)
+    if p.target_kl is not None:
+        _check(p.target_kl > 0, "ppo.target_kl", "> 0 or null", p.target_kl)
+    _check(p.stats_window_size >= 1, "ppo.stats_window_size", ">= 1", p.stats_window_size)
+    _check(t.steps >= 1, "train.steps (--steps)", "a positive integer", t.steps)
+    _check(1 <= t.n_envs <= TRAIN_SEED_STRIDE, "train.n_envs", f"in [1, {TRAIN_SEED_STRIDE}]", t.n_envs)
+    _check(t.checkpoint_freq >= 0, "train.checkpoint_freq", ">= 0 (0 = no checkpoints)", t.checkpoint_freq)
+    _check(t.keep_checkpoints >= 1, "train.keep_checkpoints", ">= 1", t.keep_checkpoints)
+    _check(t.torch_threads >= 0, "train.torch_threads", ">= 0 (0 = torch default)", t.torch_threads)
+    _check(e.episodes >= 1, "eval.episodes", ">= 1", e.episodes)
+    _check(e.freq >= 0, "eval.freq", ">= 0 (0 = no periodic evaluation)", e.freq)
+    _check(e.periodic_episodes >= 1, "eval.periodic_episodes", ">= 1", e.periodic_episodes)
+    _check(
+        e.first_seed >= EVAL_SEED_FLOOR, "eval.first_seed",
+        f">= {EVAL_SEED_FLOOR} (training seeds stay below it)", e.first_seed,
+    )
+    _check(s.seeds >= 1, "study.seeds (--seeds)", "a positive integer", s.seeds)
+    _check(
+        0 <= s.first_seed and s.first_seed + s.seeds - 1 <= MAX_TRIAL_SEED,
+        "study.first_seed + study.seeds - 1", f"in [0, {MAX_TRIAL_SEED}]", s.first_seed,
+    )
+    _check(bool(s.extractors), "study.extractors", "a non-empty list", s.extractors)
+    if c.env.stack_size is not None:
+        _check(c.env.stack_size >= 1, "env.stack_size", ">= 1 or null", c.env.stack_size)
+    _check(c.extractor.features_dim >= 1, "extractor.features_dim", ">= 1", c.extractor.features_dim)
+
+
+def check_trial_seed(seed: int) -> int:
+    """A trial seed in ``[0, 999]`` (training env seeds are ``1000 * seed + i``)."""
+    seed = _as_int("seed (--seed)", seed)
+    _check(0 <= seed <= MAX_TRIAL_SEED, "seed (--seed)", f"in [0, {MAX_TRIAL_SEED}]", seed)
+    return seed
+
+
+# -- the model ---------------------------------------------------------------
+
+
+@dataclass
+class Config:
+    """The whole configuration of a trial or a study (see ``docs/configuration.md``)."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    extractor: ExtractorConfig = field(default_factory=ExtractorConfig)
+    extractors: dict[str, dict[str, Any]] = field(default_factory=dict)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    study: StudyConfig = field(default_factory=StudyConfig)
+
+    # -- (de)serialisation
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None, *, source: str = "config") -> Config:
+        """Build and validate a config from nested dicts (unset keys keep their defaults)."""
+        data = dict(data or {})
+        unknown = [k for k in data if k not in ALL_SECTIONS]
+        if unknown:
+            k = unknown[0]
+            raise ConfigError(
+                f"{source}: unknown section {k!r}.{did_you_mean(k, ALL_SECTIONS)} "
+                f"Sections: {', '.join(ALL_SECTIONS)}."
+            )
+        kwargs: dict[str, Any] = {}
+        for name, klass in SECTIONS.items():
+            raw = data.get(name, {})
+            if raw is None:
+                raw = {}
+            if not isinstance(raw, Mapping):
+                raise ConfigError(f"{source}: section {name!r} must be a table of keys, got {raw!r}.")
+            kwargs[name] = _build_section(name, klass, dict(raw), source)
+        ext = data.get("extractors", {}) or {}
+        if not isinstance(ext, Mapping):
+            raise ConfigError(f"{source}: section 'extractors' must map extractor names to options.")
+        per: dict[str, dict[str, Any]] = {}
+        for ename, opts in ext.items():
+            if not isinstance(opts, Mapping):
+                raise ConfigError(
+                    f"{source}: extractors.{ename} must be a table of options, got {opts!r}."
+                )
+            per[str(ename)] = _extractor_options(f"extractors.{ename}", dict(opts))
+        cfg = cls(extractors=per, **kwargs)
+        _check_ranges(cfg)
+        return cfg
+
+    def merged(self, overrides: Mapping[str, Any] | None, *, source: str = "--set") -> Config:
+        """A new config with nested ``overrides`` applied (validated)."""
+        if not overrides:
+            return self.from_dict(self.to_dict())
+        return self.from_dict(deep_merge(self.to_dict(), overrides), source=source)
+
+    # -- what PPO and the extractor get
+    def ppo_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``PPO(...)``, checked against the installed signature."""
+        sig = ppo_signature()
+        out = {}
+        defaults = PPOConfig()
+        for f in dataclasses.fields(PPOConfig):
+            value = getattr(self.ppo, f.name)
+            if f.name not in sig:
+                if value == getattr(defaults, f.name):
+                    continue  # an older/newer SB3 without this keyword; default is harmless
+                raise ConfigError(
+                    f"ppo.{f.name} is not a keyword of the installed stable-baselines3 PPO; remove it."
+                )
+            out[f.name] = value
+        return out
+
+    def extractor_kwargs(self, name: str, *, pretrained: bool | None = None) -> dict[str, Any]:
+        """Keyword arguments for ``policy_kwargs(name, **these)`` (net_arch included)."""
+        e = self.extractor
+        kw: dict[str, Any] = {"features_dim": e.features_dim}
+        if e.norm != "freeze":
+            kw["norm"] = e.norm
+        if e.resize:
+            kw["resize"] = True
+        if e.pretrained:
+            kw["pretrained"] = True
+        if e.weights is not None:
+            kw["weights"] = e.weights
+        kw.update(e.options)
+        kw.update(self.extractors.get(name, {}))
+        if pretrained is not None:
+            kw["pretrained"] = pretrained
+            if not pretrained:
+                kw.pop("weights", None)
+        if not kw.get("pretrained"):
+            kw.pop("pretrained", None)
+        return kw
+
+    def net_arch(self) -> dict[str, list[int]]:
+        return {"pi": list(self.policy.pi), "vf": list(self.policy.vf)}
+
+
+_EXTRACTOR_CORE = ("features_dim", "pretrained", "weights", "norm", "resize")
+
+
+def _extractor_options(prefix: str, raw: dict[str, Any]) -> dict[str, Any]:
+    """Per-extractor options: core keys are type-checked, the rest go to the backbone."""
+    out: dict[str, Any] = {}
+    conv = _CONVERTERS["extractor"]
+    for k, v in raw.items():
+        if k == "options":
+            out.update(_as_dict(f"{prefix}.options", v))
+        elif k in _EXTRACTOR_CORE:
+            out[k] = conv[k](f"{prefix}.{k}", v)
+        else:
+            out[k] = v
+    return out
+
+
+def _build_section(name: str, klass: type, raw: dict[str, Any], source: str) -> Any:
+    names = [f.name for f in dataclasses.fields(klass)]
+    conv = _CONVERTERS[name]
+    values: dict[str, Any] = {}
+    extra: dict[str, Any] = {}
+    for k, v in raw.items():
+        if k in conv:
+            values[k] = conv[k](f"{name}.{k}", v)
+        elif name == "extractor":
+            extra[k] = v  # a backbone option, checked against the extractor's spec later
+        elif name == "ppo":
+            raise ConfigError(f"{source}: {_ppo_key_message(k)}")
+        else:
+            raise ConfigError(
+                f"{source}: unknown key {name}.{k}.{did_you_mean(k, names)} "
+                f"Keys of [{name}]: {', '.join(names)}."
+            )
+    if extra:
+        values["options"] = {**values.get("options", {}), **extra}
+    return klass(**values)
+
+
+def _ppo_key_message(k: str) -> str:
+    sig = ppo_signature()
+    if k in RESERVED_PPO:
+        return f"ppo.{k} cannot be set: {RESERVED_PPO[k]}."
+    if k in sig:
+        return f"ppo.{k} is a PPO keyword drivefx does not expose."
+    choices = [f.name for f in dataclasses.fields(PPOConfig)]
+    return (
+        f"ppo.{k} is not a keyword of stable-baselines3 PPO.{did_you_mean(k, choices)} "
+        f"Accepted: {', '.join(choices)}."
+    )
+
+
+# -- loading -----------------------------------------------------------------
+
+
+def load_config(
+    path: str | os.PathLike | None = None,
+    sets: Sequence[str] = (),
+    overrides: Mapping[str, Any] | None = None,
+    flags: Mapping[str, Any] | None = None,
+) -> Config:
+    """Defaults < file < ``overrides`` (Python) < ``sets`` (``--set``) < ``flags`` (CLI options).
+
+    ``flags`` maps dotted keys to values (``{"train.steps": 1000}``); ``None`` values are ignored.
+    """
+    data: dict[str, Any] = {}
+    if path is not None:
+        data = deep_merge(data, load_file(path))
+        Config.from_dict(data, source=f"config file {str(path)!r}")  # blame the file first
+    if overrides:
+        data = deep_merge(data, normalise_overrides(overrides))
+        Config.from_dict(data, source="overrides")
+    if sets:
+        data = deep_merge(data, parse_sets(sets))
+        Config.from_dict(data, source="--set")
+    if flags:
+        nested: dict[str, Any] = {}
+        for key, value in flags.items():
+            if value is not None:
+                set_dotted(nested, key.split("."), value)
+        data = deep_merge(data, nested)
+    return Config.from_dict(data, source="options")
+
+
+def resolve_rollout(config: Config) -> tuple[Config, list[str]]:
+    """Shrink ``ppo.n_steps``/``ppo.batch_size`` so one rollout is not larger than the run.
+
+    Returns the resolved config (what trials save and fingerprint) and the notices to print.
+    """
+    c = Config.from_dict(config.to_dict())
+    notices: list[str] = []
+    steps, n_envs = c.train.steps, c.train.n_envs
+    rollout = c.ppo.n_steps * n_envs
+    if steps < rollout:
+        n_steps = max(math.ceil(steps / n_envs), 2 if n_envs == 1 else 1)
+        notices.append(
+            f"ppo.n_steps reduced from {c.ppo.n_steps} to {n_steps}: {steps} steps is less than one "
+            f"rollout of {c.ppo.n_steps} x {n_envs} env(s)."
+        )
+        c.ppo.n_steps = n_steps
+        rollout = n_steps * n_envs
+    if c.ppo.batch_size > rollout:
+        notices.append(
+            f"ppo.batch_size reduced from {c.ppo.batch_size} to {rollout}: a rollout holds only "
+            f"{c.ppo.n_steps} x {n_envs} = {rollout} steps."
+        )
+        c.ppo.batch_size = rollout
+    return c, notices
+
+
+def fingerprint_settings(config: Config) -> dict[str, Any]:
+    """The part of a config that determines results (no study lists, no cosmetic keys)."""
+    d = config.to_dict()
+    d.pop("study", None)
+    d.pop("extractors", None)  # recorded per trial, in extractor_kwargs
+    d.pop("extractor", None)
+    for section, keys in COSMETIC_KEYS.items():
+        for k in keys:
+            d[section].pop(k, None)
+    return d

@@ -1,0 +1,198 @@
+"""Provenance and safe files: versions, command line, fingerprints, atomic writes.
+
+Everything a trial folder records about *how* it was produced lives here, so a
+RayExecutor worker writes exactly what the local executor writes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import hashlib
+import importlib.metadata as md
+import json
+import os
+import platform
+import shlex
+import socket
+import sys
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+# distribution name -> key in versions.json
+_DISTRIBUTIONS = {
+    "torch": "torch",
+    "torchvision": "torchvision",
+    "stable-baselines3": "stable_baselines3",
+    "highway-env": "highway_env",
+    "gymnasium": "gymnasium",
+    "numpy": "numpy",
+    "drivefx": "drivefx",
+}
+
+
+def now_iso() -> str:
+    """The current UTC time, ISO 8601 with seconds."""
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _dist_version(name: str) -> str | None:
+    try:
+        return md.version(name)
+    except md.PackageNotFoundError:
+        return None
+
+
+def versions() -> dict[str, Any]:
+    """Python, library and plugin versions of this process (written to ``versions.json``)."""
+    out: dict[str, Any] = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "host": socket.gethostname(),
+    }
+    for dist, key in _DISTRIBUTIONS.items():
+        out[key] = _dist_version(dist)
+    if out["drivefx"] is None:
+        import drivefx_core
+
+        out["drivefx"] = getattr(drivefx_core, "__version__", None)
+    try:
+        import torch
+
+        out["torch_threads"] = torch.get_num_threads()
+        out["cuda"] = torch.version.cuda if torch.cuda.is_available() else None
+    except Exception:  # pragma: no cover - torch is a hard dependency
+        pass
+    plugins = []
+    try:
+        from drivefx_core.registry import get_registry
+
+        for p in get_registry().plugins():
+            plugins.append(
+                {
+                    "name": p.name,
+                    "distribution": p.distribution,
+                    "version": p.version,
+                    "extractors": list(p.extractors),
+                    "error": p.error,
+                }
+            )
+    except Exception as exc:  # provenance must never stop a trial
+        plugins.append({"error": f"registry unavailable: {type(exc).__name__}: {exc}"})
+    out["plugins"] = plugins
+    return out
+
+
+def command_line(argv: Sequence[str] | None = None) -> list[str]:
+    """The command line of this process (``sys.argv`` by default)."""
+    return list(sys.argv if argv is None else argv)
+
+
+def format_command(argv: Sequence[str]) -> str:
+    """A shell-quoted command line."""
+    return shlex.join([str(a) for a in argv])
+
+
+def canonical_json(obj: Any) -> str:
+    """Key-sorted, compact JSON: the input of :func:`fingerprint`."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def fingerprint(obj: Any) -> str:
+    """A short, stable hash of a JSON-able object (16 hex digits of SHA-256)."""
+    return hashlib.sha256(canonical_json(obj).encode()).hexdigest()[:16]
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` -> ``{"a.b": 1}`` (lists stay values)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping) and v:
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def diff_keys(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """Human-readable ``key: old -> new`` lines for the dotted keys that differ."""
+    fo, fn = flatten(old), flatten(new)
+    lines = []
+    for key in sorted(set(fo) | set(fn)):
+        a, b = fo.get(key, "<unset>"), fn.get(key, "<unset>")
+        if canonical_json(a) != canonical_json(b):
+            lines.append(f"{key}: {json.dumps(a, default=str)} -> {json.dumps(b, default=str)}")
+    return lines
+
+
+# -- atomic files ----------------------------------------------------------
+
+
+def _tmp_path(path: Path) -> Path:
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(name)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` so readers see the old file or the new one, never half."""
+    path = Path(path)
+    tmp = _tmp_path(path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
+
+
+def atomic_save_model(model: Any, path: str | os.PathLike) -> None:
+    """``model.save`` to a temporary ``.zip`` next to ``path``, then ``os.replace``."""
+    path = Path(path)
+    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.zip", dir=path.parent)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        model.save(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def read_json(path: str | os.PathLike) -> Any | None:
+    """The JSON in ``path``, or ``None`` if it is missing or unreadable."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists (on this host)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True

@@ -1,0 +1,448 @@
+"""The drivefx environments: highway-env base envs with a shared image observation.
+
+Heavy module (imports highway_env and pygame): it is only imported when a
+scenario env is made, through the entry-point strings in ``registry.py``.
+
+Every env here:
+
+* returns a *copy* of a ``(stack, 150, 150)`` uint8 grey image, channel first,
+  rows = screen y (the stock ``GrayscaleObservation`` returns its internal,
+  transposed ``(stack, W, H)`` buffer, the same object every step);
+* paints the ego yellow and every other vehicle blue, converted to grey with
+  :data:`~drivefx_core.scenarios.rendering.GREY_WEIGHTS`;
+* refuses to start with an all-black observation (headless rendering broken);
+* truncates after exactly ``round(duration * policy_frequency)`` steps and
+  terminates on a crash, on leaving the road, or on reaching the goal;
+* puts ``termination_reason``, ``crashed``, ``on_road``, ``reward_terms``,
+  ``paper_reward``, ``stock_reward``, ``n_opponents`` ... in ``info``
+  (docs/scenarios.md lists them).
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
+import numpy as np
+from gymnasium import spaces
+
+from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
+from drivefx_core.scenarios.registry import get_scenario, steps_for
+from drivefx_core.scenarios.rendering import (
+    EGO_COLOR,
+    OPPONENT_COLOR,
+    ensure_headless_video_driver,
+)
+
+ensure_headless_video_driver()  # before highway_env imports pygame
+
+from highway_env import utils  # noqa: E402
+from highway_env.envs.common.action import ContinuousAction, DiscreteMetaAction  # noqa: E402
+from highway_env.envs.highway_env import HighwayEnvFast  # noqa: E402
+from highway_env.envs.intersection_env import IntersectionEnv  # noqa: E402
+from highway_env.envs.merge_env import MergeEnv  # noqa: E402
+from highway_env.envs.racetrack_env import ConnectedLaneRacetrackEnv  # noqa: E402
+from highway_env.envs.roundabout_env import RoundaboutEnv  # noqa: E402
+from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle  # noqa: E402
+
+#: The paper's reward constants, used for ``info["paper_reward"]`` in every
+#: scenario (the ``paper`` scenario reads them from its config instead).
+PAPER_REWARD = {
+    "collision_reward": -1.0,
+    "off_road_reward": -1.0,
+    "lane_centering_reward": 2.0,
+    "lane_centering_cost": 4.0,
+    "action_reward": -0.3,
+}
+
+#: Config keys drivefx adds on top of highway-env's.
+DRIVEFX_CONFIG_KEYS = frozenset({"duration", "terminate_off_road", "off_road_reward", "opponents_range"})
+
+OBSERVATION_KEYS = frozenset(
+    {"type", "observation_shape", "stack_size", "weights", "scaling", "centering_position"}
+)
+
+
+def _merge_config(scenario_name: str, base_keys: set[str], stack_size: Any, overrides: Any) -> dict:
+    """The scenario's config with ``overrides`` merged in, validated."""
+    config = get_scenario(scenario_name).env_config()
+    if not isinstance(stack_size, int | np.integer) or isinstance(stack_size, bool) or stack_size < 1:
+        raise ConfigError(
+            f"stack_size={stack_size!r} for scenario {scenario_name!r} is not valid: it must be an "
+            f"integer >= 1; pass e.g. stack_size=4."
+        )
+    if overrides is None:
+        overrides = {}
+    if not isinstance(overrides, Mapping):
+        raise ConfigError(
+            f"config={overrides!r} for scenario {scenario_name!r} is not valid: it must be a dict "
+            f"of highway-env settings; pass e.g. config={{'duration': 60}}."
+        )
+    allowed = base_keys | set(config) | DRIVEFX_CONFIG_KEYS
+    for key, value in overrides.items():
+        if key not in allowed:
+            raise ConfigError(
+                f"Config key {key!r} is not a setting of scenario {scenario_name!r} (highway-env "
+                f"would ignore it silently); fix the key.{did_you_mean(str(key), sorted(allowed))}"
+            )
+        if key == "observation":
+            if not isinstance(value, Mapping):
+                raise ConfigError(
+                    f"config['observation']={value!r} is not valid: it must be a dict of "
+                    f"GrayscaleObservation settings; pass e.g. {{'scaling': 3.0}}."
+                )
+            for sub in value:
+                if sub not in OBSERVATION_KEYS:
+                    raise ConfigError(
+                        f"config['observation'][{sub!r}] is not a GrayscaleObservation setting; "
+                        f"use one of {sorted(OBSERVATION_KEYS)}."
+                        f"{did_you_mean(str(sub), sorted(OBSERVATION_KEYS))}"
+                    )
+            if value.get("type", "GrayscaleObservation") != "GrayscaleObservation":
+                raise ConfigError(
+                    f"config['observation']['type']={value['type']!r} is not supported: drivefx "
+                    f"scenarios always observe grey images; drop the 'type' key."
+                )
+            if "stack_size" in value and value["stack_size"] != stack_size:
+                raise ConfigError(
+                    "config['observation']['stack_size'] conflicts with the stack_size option; "
+                    "set the frame stack with stack_size=N only."
+                )
+            config["observation"].update(copy.deepcopy(dict(value)))
+        elif key == "action":
+            if not isinstance(value, Mapping):
+                raise ConfigError(
+                    f"config['action']={value!r} is not valid: it must be a dict of highway-env "
+                    f"action settings; pass e.g. {{'steering_range': [-0.5, 0.5]}}."
+                )
+            action = dict(value)
+            if "type" in action and action["type"] != config["action"]["type"]:
+                config["action"] = copy.deepcopy(action)
+            else:
+                config["action"].update(copy.deepcopy(action))
+        else:
+            config[key] = copy.deepcopy(value)
+    config["observation"]["stack_size"] = int(stack_size)
+    config["observation"]["observation_shape"] = tuple(config["observation"]["observation_shape"])
+    return config
+
+
+class DrivefxEnvMixin:
+    """Behaviour shared by every drivefx scenario env (put it first in the bases)."""
+
+    SCENARIO: ClassVar[str]
+    #: "paper": the scalar reward is the paper's; "stock": the base env's.
+    REWARD: ClassVar[str] = "stock"
+
+    def __init__(
+        self,
+        config: dict | None = None,
+        render_mode: str | None = None,
+        stack_size: int = 1,
+        seed: int | None = None,
+    ) -> None:
+        ensure_headless_video_driver(render_mode)
+        base_keys = set(super().default_config())  # type: ignore[misc]
+        full_config = _merge_config(self.SCENARIO, base_keys, stack_size, config)
+        # instance copy: AbstractEnv.update_metadata writes into the class dict otherwise
+        self.metadata = {
+            "render_modes": ["human", "rgb_array"],
+            "render_fps": 2 * full_config["policy_frequency"],
+        }
+        self.stack_size = int(stack_size)
+        self._pending_seed = seed
+        self._constructed = False
+        self._episode_steps = 0
+        self._max_steps = steps_for(full_config["duration"], full_config["policy_frequency"])
+        self.n_opponents = 0
+        super().__init__(config=full_config, render_mode=render_mode)  # type: ignore[call-arg]
+        self._constructed = True
+
+    # ----------------------------------------------------------------- spaces
+    def define_spaces(self) -> None:
+        super().define_spaces()  # type: ignore[misc]
+        w, h = self.observation_type.observation_shape
+        self.observation_space = spaces.Box(
+            low=0, high=255, shape=(self.observation_type.shape[0], h, w), dtype=np.uint8
+        )
+
+    @property
+    def max_episode_steps(self) -> int:
+        return self._max_steps
+
+    # ------------------------------------------------------------ observation
+    def _image(self, stack: np.ndarray) -> np.ndarray:
+        # highway-env's buffer is (stack, W, H); return a fresh (stack, H, W) image array
+        return np.ascontiguousarray(stack.transpose(0, 2, 1))
+
+    def observe_frame(self) -> np.ndarray:
+        """Render the current scene to one (H, W) grey frame, leaving the stack alone."""
+        return np.ascontiguousarray(self.observation_type._render_to_grayscale().T)
+
+    def pixel_of(self, position: Any) -> tuple[int, int]:
+        """(row, col) of world ``position`` [m] in the last rendered observation frame."""
+        col, row = self.observation_type.viewer.sim_surface.pos2pix(position[0], position[1])
+        return int(row), int(col)
+
+    def _paint_vehicles(self) -> None:
+        if self.road is None:
+            return
+        for vehicle in self.road.vehicles:
+            vehicle.color = EGO_COLOR if vehicle in self.controlled_vehicles else OPPONENT_COLOR
+
+    # ---------------------------------------------------------------- running
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is None and self._pending_seed is not None:
+            seed = self._pending_seed
+            if self._constructed:  # the construction-time reset does not use it up
+                self._pending_seed = None
+        self._episode_steps = 0
+        obs, info = super().reset(seed=seed, options=options)  # type: ignore[misc]
+        self._max_steps = steps_for(self.config["duration"], self.config["policy_frequency"])
+        buffer = self.observation_type.obs
+        buffer[:-1] = buffer[-1]  # start with a full stack of the first frame, not black frames
+        if not buffer[-1].any():
+            raise DrivefxError(
+                f"Scenario {self.SCENARIO!r} rendered an all-black first observation: highway-env "
+                f"drew nothing (SDL_VIDEODRIVER={self._sdl_driver()!r}; 'dummy' disables drawing); "
+                f"unset SDL_VIDEODRIVER or set it to 'offscreen' before making the env."
+            )
+        info["termination_reason"] = None
+        return self._image(buffer), info
+
+    @staticmethod
+    def _sdl_driver() -> str | None:
+        import os
+
+        return os.environ.get("SDL_VIDEODRIVER")
+
+    def _reset(self) -> None:
+        super()._reset()  # type: ignore[misc]
+        self.n_opponents = len([v for v in self.road.vehicles if v not in self.controlled_vehicles])
+        self._paint_vehicles()
+
+    def _simulate(self, action=None) -> None:
+        super()._simulate(action)  # type: ignore[misc]
+        self._paint_vehicles()  # vehicles spawned since the last step (intersection)
+
+    def step(self, action):
+        self._episode_steps += 1
+        obs, reward, terminated, truncated, info = super().step(action)  # type: ignore[misc]
+        terminated, truncated = bool(terminated), bool(truncated)
+        reason = None
+        if terminated:
+            if self.vehicle.crashed:
+                reason = "crash"
+            elif not self.vehicle.on_road:
+                reason = "off_road"
+            else:
+                reason = "arrived"
+        elif truncated:
+            reason = "time_limit"
+        info["termination_reason"] = reason
+        info["episode_step"] = self._episode_steps
+        return self._image(obs), float(reward), terminated, truncated, info
+
+    def _is_terminated(self) -> bool:
+        vehicle = self.vehicle
+        off_road = self.config.get("terminate_off_road", True) and not vehicle.on_road
+        return bool(vehicle.crashed or off_road or self._has_arrived())
+
+    def _is_truncated(self) -> bool:
+        return self._episode_steps >= self._max_steps
+
+    def _has_arrived(self) -> bool:
+        return False
+
+    # ----------------------------------------------------------------- reward
+    def _steering(self, action: Any) -> float:
+        """|steering| in [0, 1] of ``action`` (0 when the action does not steer)."""
+        at = self.action_type
+        if type(at) is ContinuousAction and at.lateral and action is not None:
+            values = np.asarray(action, dtype=float).ravel()
+            if values.size:
+                return float(abs(np.clip(values[-1], -1.0, 1.0)))
+        return 0.0
+
+    def _paper_weights(self) -> Mapping[str, float]:
+        return PAPER_REWARD
+
+    def _paper_terms(self, action: Any) -> dict[str, float]:
+        """The paper's reward terms, unweighted (same keys in every scenario)."""
+        vehicle = self.vehicle
+        _, lateral = vehicle.lane.local_coordinates(vehicle.position)
+        cost = self._paper_weights()["lane_centering_cost"]
+        return {
+            "lane_centering": float(1.0 / (1.0 + cost * lateral**2)),
+            "steering": self._steering(action),
+            "collision": float(vehicle.crashed),
+            "on_road": float(vehicle.on_road),
+        }
+
+    def _paper_reward(self, action: Any) -> float:
+        w = self._paper_weights()
+        terms = self._paper_terms(action)
+        if terms["collision"]:
+            return float(w["collision_reward"])
+        if not terms["on_road"]:
+            return float(w["off_road_reward"])
+        return float(
+            w["lane_centering_reward"] * terms["lane_centering"]
+            + w["action_reward"] * terms["steering"]
+        )
+
+    def _stock_reward(self, action: Any) -> float:
+        return float(super()._reward(action))  # type: ignore[misc]
+
+    def _reward(self, action: Any) -> float:
+        if self.REWARD == "paper":
+            return self._paper_reward(action)
+        return self._stock_reward(action)
+
+    def _info(self, obs: Any, action: Any = None) -> dict:
+        info = super()._info(obs, action)  # type: ignore[misc]
+        info["crashed"] = bool(self.vehicle.crashed)
+        info["on_road"] = bool(self.vehicle.on_road)
+        info["reward_terms"] = self._paper_terms(action)
+        info["paper_reward"] = self._paper_reward(action)
+        info["stock_reward"] = self._stock_reward(action)
+        info["n_opponents"] = self.n_opponents
+        info["scenario"] = self.SCENARIO
+        info["policy_frequency"] = self.config["policy_frequency"]
+        return info
+
+    def _is_discrete_meta(self) -> bool:
+        return isinstance(self.action_type, DiscreteMetaAction)
+
+
+class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
+    """racetrack-v1 as the paper sets it up (steering only, 1-5 opponents, paper reward)."""
+
+    SCENARIO = "paper"
+    REWARD = "paper"
+
+    def _paper_weights(self) -> Mapping[str, float]:
+        return {key: float(self.config[key]) for key in PAPER_REWARD}
+
+    def _rewards(self, action: Any) -> dict[str, float]:
+        """racetrack's terms, with |steering| of the clipped action."""
+        terms = self._paper_terms(action)
+        return {
+            "lane_centering_reward": terms["lane_centering"],
+            "action_reward": terms["steering"],
+            "collision_reward": terms["collision"],
+            "on_road_reward": terms["on_road"],
+        }
+
+    def _info(self, obs: Any, action: Any = None) -> dict:
+        info = super()._info(obs, action)
+        info["racetrack_reward"] = info["stock_reward"]
+        return info
+
+    def _make_vehicles(self) -> None:
+        """racetrack's scene with a uniform number of opponents in ``opponents_range``.
+
+        Stock racetrack places 1 front vehicle plus ``integers(other_vehicles)``
+        more and silently drops any within 20 m of another, so the count is not
+        uniform. Here the count is drawn first (uniform, env RNG) and positions
+        are re-drawn until every opponent fits.
+        """
+        rng = self.np_random
+        low, high = (int(v) for v in self.config["opponents_range"])
+        if not 0 <= low <= high:
+            raise ConfigError(
+                f"opponents_range={self.config['opponents_range']!r} is not valid: it must be "
+                f"[low, high] with 0 <= low <= high; pass e.g. [1, 5]."
+            )
+        target = int(rng.integers(low, high + 1))
+
+        self.controlled_vehicles = []
+        lane_index = ("a", "b", int(rng.integers(2)))
+        ego = self.action_type.vehicle_class.make_on_lane(
+            self.road, lane_index, speed=None, longitudinal=rng.uniform(20, 50)
+        )
+        self.controlled_vehicles.append(ego)
+        self.road.vehicles.append(ego)
+        if target == 0:
+            return
+
+        front = IDMVehicle.make_on_lane(
+            self.road,
+            ("b", "c", lane_index[-1]),
+            longitudinal=rng.uniform(low=0.0, high=self.road.network.get_lane(("b", "c", 0)).length),
+            speed=6.0 + rng.uniform(high=3.0),
+        )
+        self.road.vehicles.append(front)
+        placed, attempts = 1, 0
+        while placed < target and attempts < 200:
+            attempts += 1
+            rand_lane_index = self.road.network.random_lane_index(rng)
+            vehicle = IDMVehicle.make_on_lane(
+                self.road,
+                rand_lane_index,
+                longitudinal=rng.uniform(
+                    low=0.0, high=self.road.network.get_lane(rand_lane_index).length
+                ),
+                speed=6.0 + rng.uniform(high=3.0),
+            )
+            if all(np.linalg.norm(vehicle.position - v.position) >= 20 for v in self.road.vehicles):
+                self.road.vehicles.append(vehicle)
+                placed += 1
+
+
+class HighwayScenarioEnv(DrivefxEnvMixin, HighwayEnvFast):
+    SCENARIO = "highway"
+
+
+class MergeScenarioEnv(DrivefxEnvMixin, MergeEnv):
+    SCENARIO = "merge"
+
+    def _rewards(self, action: Any) -> dict[str, float]:
+        # stock merge counts ``action in [0, 2]`` as a lane change: meaningless for
+        # a continuous action (and an error for a 2-vector), so it is 0 here.
+        scaled_speed = utils.lmap(self.vehicle.speed, self.config["reward_speed_range"], [0, 1])
+        return {
+            "collision_reward": float(self.vehicle.crashed),
+            "right_lane_reward": self.vehicle.lane_index[2] / 1,
+            "high_speed_reward": float(scaled_speed),
+            "lane_change_reward": float(self._is_discrete_meta() and action in [0, 2]),
+            "merging_speed_reward": float(
+                sum(
+                    (vehicle.target_speed - vehicle.speed) / vehicle.target_speed
+                    for vehicle in self.road.vehicles
+                    if vehicle.lane_index == ("b", "c", 2) and isinstance(vehicle, ControlledVehicle)
+                )
+            ),
+        }
+
+    def _stock_reward(self, action: Any) -> float:
+        # Stock merge cannot leave the road (its ego changes lanes by DiscreteMetaAction), so
+        # its reward has no on-road factor; with continuous steering drivefx multiplies by
+        # on_road as highway, roundabout, intersection and racetrack do.
+        return float(super()._stock_reward(action) * float(self.vehicle.on_road))
+
+    def _has_arrived(self) -> bool:
+        return bool(self.vehicle.position[0] > 370)
+
+
+class RoundaboutScenarioEnv(DrivefxEnvMixin, RoundaboutEnv):
+    SCENARIO = "roundabout"
+
+    def _rewards(self, action: Any) -> dict[str, float]:
+        # as stock roundabout, without the discrete-only lane-change term
+        return {
+            "collision_reward": float(self.vehicle.crashed),
+            "high_speed_reward": MDPVehicle.get_speed_index(self.vehicle)
+            / (MDPVehicle.DEFAULT_TARGET_SPEEDS.size - 1),
+            "lane_change_reward": float(self._is_discrete_meta() and action in [0, 2]),
+            "on_road_reward": float(self.vehicle.on_road),
+        }
+
+
+class IntersectionScenarioEnv(DrivefxEnvMixin, IntersectionEnv):
+    SCENARIO = "intersection"
+
+    def _has_arrived(self) -> bool:
+        return bool(self.has_arrived(self.vehicle))

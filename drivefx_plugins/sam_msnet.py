@@ -1,0 +1,219 @@
+"""The paper's feature extractor: spatial attention in two multi-scale branches.
+
+Chang, Wu and Ooi (Eng. Proc. 2025, 120, 27), sections 2.3 and 3. One block is::
+
+    f = conv_kxk(x)                  # padding "same"
+    a = SpatialAttention(f)          # CBAM's SAM: sigmoid(conv7x7([mean_c(f); max_c(f)]))
+    y = maxpool2x2(relu(f + f * a))  # attention applied with a residual connection
+
+Two parallel branches of three blocks (3x3 convs and 7x7 convs) are flattened,
+concatenated and mapped by fully connected layers with ReLU to ``features_dim``.
+Each branch ends in an adaptive average pool to a fixed grid (default 8x8) so the
+fully connected input does not grow with the frame size; ``docs/extractors.md``
+gives the reasons and the measured cost.
+
+Registered names: ``sam_msnet`` and the ablations ``sam_msnet_nosam`` (no
+attention), ``sam_msnet_3x3`` and ``sam_msnet_7x7`` (one branch only). They are one
+class, :class:`SamMsNet`, with different option defaults.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from drivefx_core import BuildContext, DrivefxError, ExtractorSpec, InputAdapterSpec, hookimpl
+
+DEFAULTS: dict[str, Any] = {
+    "widths": (16, 32, 32),
+    "branches": (3, 7),
+    "use_sam": True,
+    "hidden": (256,),
+    "grid": (8, 8),
+}
+
+SAM_KERNEL = 7  # CBAM's spatial attention kernel
+
+
+class OptionError(DrivefxError, ValueError):
+    """An option value the sam_msnet factory cannot use."""
+
+
+class SpatialAttention(nn.Module):
+    """CBAM's spatial attention module (Woo et al. 2018), the paper's SAM.
+
+    Average- and max-pools the features across channels, concatenates the two
+    maps (average first), applies one 7x7 convolution to a single channel and a
+    sigmoid. ``forward`` returns the attention map ``(B, 1, H, W)`` in [0, 1], not
+    the re-weighted features, so a forward hook on this module captures the map.
+    """
+
+    def __init__(self, kernel_size: int = SAM_KERNEL) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(2, 1, kernel_size, padding=kernel_size // 2, bias=True)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        pooled = torch.cat([x.mean(dim=1, keepdim=True), x.max(dim=1, keepdim=True).values], dim=1)
+        return torch.sigmoid(self.conv(pooled))
+
+
+class SamBlock(nn.Module):
+    """The paper's building block: conv -> SAM with residual -> ReLU -> 2x2 max-pool.
+
+    ``out = maxpool(relu(f + f * sam(f)))`` with ``f = conv(x)``; without SAM
+    (``use_sam=False``) it is ``maxpool(relu(f))``.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, use_sam: bool) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, padding="same")
+        self.sam = SpatialAttention() if use_sam else None
+        self.act = nn.ReLU()
+        self.pool = nn.MaxPool2d(2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.conv(x)
+        if self.sam is not None:
+            f = f + f * self.sam(f)
+        return self.pool(self.act(f))
+
+
+class SamMsNet(nn.Module):
+    """Multi-scale SAM network: one branch of :class:`SamBlock` per kernel size, then FCs.
+
+    :param in_channels: input channels (frame stack).
+    :param features_dim: size of the output features (after the last ReLU).
+    :param widths: output channels of the blocks of each branch (one block per entry).
+    :param branches: kernel size of each branch, e.g. ``(3, 7)``.
+    :param use_sam: put a :class:`SpatialAttention` in every block.
+    :param hidden: widths of the hidden fully connected layers before the output layer.
+    :param grid: ``(h, w)`` each branch's map is average-pooled to before flattening;
+        ``None`` flattens the full map (the fully connected input then scales with the image).
+    :param height: input height, used to size the first fully connected layer.
+    :param width: input width.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        features_dim: int,
+        *,
+        widths: Sequence[int],
+        branches: Sequence[int],
+        use_sam: bool,
+        hidden: Sequence[int],
+        grid: tuple[int, int] | None,
+        height: int,
+        width: int,
+    ) -> None:
+        super().__init__()
+        self.branches = nn.ModuleDict()
+        for k in branches:
+            blocks, c = [], in_channels
+            for w in widths:
+                blocks.append(SamBlock(c, w, k, use_sam))
+                c = w
+            self.branches[f"k{k}"] = nn.Sequential(*blocks)
+        self.pool = nn.AdaptiveAvgPool2d(grid) if grid is not None else nn.Identity()
+        h, w = height, width
+        for _ in widths:
+            h, w = h // 2, w // 2
+        if grid is not None:
+            h, w = grid
+        if h < 1 or w < 1:
+            raise OptionError(
+                f"sam_msnet: {len(widths)} blocks halve a {height}x{width} image to nothing; "
+                "use fewer widths or a larger observation."
+            )
+        n_in = len(branches) * widths[-1] * h * w
+        layers: list[nn.Module] = []
+        for n_out in (*hidden, features_dim):
+            layers += [nn.Linear(n_in, n_out), nn.ReLU()]
+            n_in = n_out
+        self.head = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        feats = [torch.flatten(self.pool(branch(x)), 1) for branch in self.branches.values()]
+        return self.head(torch.cat(feats, dim=1))
+
+
+def _int_tuple(name: str, value: Any, *, allow_empty: bool = False) -> tuple[int, ...]:
+    if isinstance(value, int) and not isinstance(value, bool):
+        value = (value,)
+    try:
+        out = tuple(value)
+    except TypeError:
+        out = ()
+        ok = False
+    else:
+        ok = all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in out)
+    if not ok or (not out and not allow_empty):
+        raise OptionError(
+            f"sam_msnet option {name}={value!r} must be a list of positive integers, e.g. "
+            f"{name}={list(DEFAULTS[name])}."
+        )
+    return out
+
+
+def _grid(value: Any) -> tuple[int, int] | None:
+    if value is None or value == 0:
+        return None
+    g = _int_tuple("grid", value)
+    if len(g) == 1:
+        g = (g[0], g[0])
+    if len(g) != 2:
+        raise OptionError(f"sam_msnet option grid={value!r} must be (h, w), an int or null.")
+    return g  # type: ignore[return-value]
+
+
+def build_sam_msnet(
+    ctx: BuildContext,
+    widths: Sequence[int] = DEFAULTS["widths"],
+    branches: Sequence[int] = DEFAULTS["branches"],
+    use_sam: bool = DEFAULTS["use_sam"],
+    hidden: Sequence[int] = DEFAULTS["hidden"],
+    grid: Any = DEFAULTS["grid"],
+) -> SamMsNet:
+    """Build :class:`SamMsNet` for ``ctx``; ends in ReLU with ``ctx.features_dim`` outputs."""
+    kernels = _int_tuple("branches", branches)
+    if len(set(kernels)) != len(kernels):
+        raise OptionError(f"sam_msnet option branches={branches!r} repeats a kernel size.")
+    return SamMsNet(
+        ctx.in_channels,
+        ctx.features_dim,
+        widths=_int_tuple("widths", widths),
+        branches=kernels,
+        use_sam=bool(use_sam),
+        hidden=_int_tuple("hidden", hidden, allow_empty=True),
+        grid=_grid(grid),
+        height=ctx.height,
+        width=ctx.width,
+    )
+
+
+_VARIANTS = {
+    "sam_msnet": ({}, "paper's net: SAM blocks in 3x3 and 7x7 branches, FC to features_dim"),
+    "sam_msnet_nosam": ({"use_sam": False}, "sam_msnet ablation without spatial attention"),
+    "sam_msnet_3x3": ({"branches": (3,)}, "sam_msnet ablation: the 3x3 branch only"),
+    "sam_msnet_7x7": ({"branches": (7,)}, "sam_msnet ablation: the 7x7 branch only"),
+}
+
+
+@hookimpl
+def register_extractors(register):
+    """Register ``sam_msnet`` and its three ablations."""
+    for name, (overrides, summary) in _VARIANTS.items():
+        register(
+            ExtractorSpec(
+                name=name,
+                family="paper",
+                summary=summary,
+                factory=build_sam_msnet,
+                adapter=InputAdapterSpec(channels="native"),
+                options={**DEFAULTS, **overrides},
+                owns_projection=True,
+            )
+        )

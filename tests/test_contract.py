@@ -1,0 +1,53 @@
+"""Every registered extractor passes the contract kit.
+
+The parameter list comes from the live registry, so an installed plugin
+(the example plugin included) is tested because it is registered.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torchvision
+
+from drivefx_core import get_registry
+from drivefx_core.testing import check_extractor
+
+NAMES = get_registry().names()
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_contract(name):
+    report = check_extractor(name)
+    assert len(report.passed) == 3
+
+
+@pytest.mark.parametrize("name", ["resnet18", "mobilenet_v3_small", "squeezenet1_1"])
+def test_contract_with_pretrained_weights(name, tmp_path):
+    torch.manual_seed(0)
+    path = tmp_path / f"{name}.pth"
+    torch.save(getattr(torchvision.models, name)().state_dict(), path)
+    check_extractor(name, weights=str(path))
+
+
+def test_the_kit_catches_a_broken_extractor():
+    from torch import nn
+
+    from drivefx_core import ExtractorSpec, hookimpl
+
+    class Frozen(nn.Module):
+        def __init__(self, ctx):
+            super().__init__()
+            self.used = nn.Conv2d(ctx.in_channels, 4, 8, 8)
+            self.unused = nn.Linear(3, 3)  # never reached by forward: no gradient
+
+        def forward(self, x):
+            return self.used(x)
+
+    class Plugin:
+        @hookimpl
+        def register_extractors(self, register):
+            register(ExtractorSpec(name="kit_bad", family="t", summary="s", factory=Frozen))
+
+    with get_registry().plugin(Plugin(), name="kit-bad"), pytest.raises(AssertionError, match="no gradient.*unused"):
+        check_extractor("kit_bad", ppo=False)

@@ -1,0 +1,165 @@
+"""The registry: entry points, broken plugins, duplicates, filters, suggestions."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+from torch import nn
+
+from drivefx_core import ExtractorSpec, Registry, hookimpl
+from drivefx_core.errors import BrokenPluginError, DuplicateExtractorError, UnknownExtractorError
+from tests.conftest import make_plugin_dist
+
+BUILTINS = {
+    "sam_msnet", "sam_msnet_nosam", "sam_msnet_3x3", "sam_msnet_7x7", "nature_cnn",
+    "impala_cnn", "mobilenet_v3_small", "squeezenet1_1", "resnet18",
+}
+
+GOOD = """
+from torch import nn
+from drivefx_core import ExtractorSpec, hookimpl
+
+@hookimpl
+def register_extractors(register):
+    register(ExtractorSpec(name="{name}", family="test", summary="s",
+                           factory=lambda ctx: nn.Conv2d(ctx.in_channels, 4, 8, 8)))
+"""
+
+
+def _spec(name: str) -> ExtractorSpec:
+    return ExtractorSpec(name=name, family="test", summary="s", factory=lambda ctx: nn.Identity())
+
+
+def test_builtins_come_through_entry_points_and_core_imports_no_plugin():
+    code = (
+        "import sys, drivefx_core, drivefx_core.cli.main;"
+        "assert not [m for m in sys.modules if m.startswith('drivefx_plugins')], 'core imported a plugin';"
+        "from drivefx_core import get_registry; r = get_registry();"
+        "print(' '.join(sorted({s.plugin for s in r.list()}))); print(' '.join(r.names()))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    plugins, names = out.splitlines()
+    assert BUILTINS <= set(names.split())
+    assert "example_tiny_cnn" in names.split()
+    assert {"sam_msnet", "classic", "torchvision", "timm", "example"} <= set(plugins.split())
+
+
+def test_builtin_specs_record_their_distribution():
+    reg = Registry()
+    spec = reg.get("resnet18")
+    assert (spec.plugin, spec.distribution) == ("torchvision", "drivefx")
+    assert spec.version
+
+
+def test_in_process_plugin_registers_and_unregisters():
+    reg = Registry(load_entry_points=False)
+
+    class Plugin:
+        @hookimpl
+        def register_extractors(self, register):
+            register(_spec("mine"))
+
+    with reg.plugin(Plugin(), name="mine-plugin") as info:
+        assert info.extractors == ["mine"]
+        assert reg.get("mine").plugin == "mine-plugin"
+    with pytest.raises(UnknownExtractorError):
+        reg.get("mine")
+
+
+def test_in_process_duplicate_names_both_plugins():
+    reg = Registry(load_entry_points=False)
+
+    class A:
+        @hookimpl
+        def register_extractors(self, register):
+            register(_spec("same"))
+
+    reg.register_plugin(A(), name="first")
+    with pytest.raises(DuplicateExtractorError, match="'first'.*'second'"):
+        reg.register_plugin(A(), name="second")
+    assert reg.get("same").plugin == "first"  # nothing overwritten
+
+
+def test_unknown_name_suggests_close_matches():
+    reg = Registry()
+    with pytest.raises(UnknownExtractorError, match="Did you mean: resnet18"):
+        reg.get("resnet81")
+
+
+def test_fnmatch_listing_is_naturally_sorted():
+    reg = Registry()
+    names = [s.name for s in reg.list("sam_msnet*")]
+    assert names[0] == "sam_msnet" and set(names) == {n for n in BUILTINS if n.startswith("sam")}
+    assert reg.list("nothing-matches-*") == []
+
+
+def test_plugin_that_fails_to_import_is_broken_and_others_work(plugin_path):
+    make_plugin_dist(plugin_path, "drivefx-broken", "drivefx_broken", "import not_a_module_xyz\n")
+    reg = Registry()
+    broken = {p.name: p for p in reg.plugins()}["drivefx_broken"]
+    assert broken.broken and "not_a_module_xyz" in broken.error
+    assert broken.distribution == "drivefx-broken"
+    assert reg.get("nature_cnn").name == "nature_cnn"  # everything else keeps working
+    with pytest.raises(UnknownExtractorError, match="drivefx_broken.*not_a_module_xyz"):
+        reg.get("whatever_it_provides")
+
+
+def test_plugin_whose_hook_raises_names_plugin_and_original_error(plugin_path):
+    make_plugin_dist(
+        plugin_path, "drivefx-raises", "drivefx_raises",
+        """
+        from torch import nn
+        from drivefx_core import ExtractorSpec, hookimpl
+
+        @hookimpl
+        def register_extractors(register):
+            register(ExtractorSpec(name="half_done", family="t", summary="s", factory=nn.Identity))
+            raise RuntimeError("weights index unreachable")
+        """,
+    )
+    reg = Registry()
+    with pytest.raises(BrokenPluginError, match="drivefx_raises.*RuntimeError: weights index unreachable"):
+        reg.get("half_done")
+    assert "nature_cnn" in reg.names()
+
+
+def test_two_plugins_registering_one_name_is_a_conflict_naming_both(plugin_path):
+    make_plugin_dist(plugin_path, "drivefx-dup-a", "dup_a", GOOD.format(name="twin"))
+    make_plugin_dist(plugin_path, "drivefx-dup-b", "dup_b", GOOD.format(name="twin"))
+    reg = Registry()
+    with pytest.raises(DuplicateExtractorError, match="'dup_a' and 'dup_b'"):
+        reg.get("twin")
+    assert reg.conflicts() == {"twin": ["dup_a", "dup_b"]}
+    assert "twin" not in reg.names()
+
+
+def test_env_var_limits_which_distributions_load(plugin_path, monkeypatch):
+    make_plugin_dist(plugin_path, "drivefx-extra", "extra_plugin", GOOD.format(name="extra_one"))
+    monkeypatch.setenv("DRIVEFX_PLUGINS", "drivefx-extra")
+    reg = Registry()
+    assert reg.names() == ["extra_one"]
+    monkeypatch.setenv("DRIVEFX_PLUGINS", "drivefx")
+    assert "extra_one" not in Registry().names() and "resnet18" in Registry().names()
+    monkeypatch.setenv("DRIVEFX_PLUGINS", "")
+    assert Registry().names() == []
+
+
+def test_resolver_hook_answers_unregistered_names():
+    reg = Registry(load_entry_points=False)
+
+    class Resolver:
+        @hookimpl
+        def resolve_extractor(self, name):
+            return _spec(name) if name.startswith("dyn/") else None
+
+    reg.register_plugin(Resolver(), name="resolver")
+    assert reg.get("dyn/anything").name == "dyn/anything"
+    with pytest.raises(UnknownExtractorError):
+        reg.get("static")
+
+
+def test_spec_rejects_bad_names():
+    with pytest.raises(ValueError, match="not valid"):
+        _spec("Has Spaces")
