@@ -669,6 +669,12 @@ def resolve_rollout(config: Config) -> tuple[Config, list[str]]:
             f"{c.ppo.n_steps} x {n_envs} = {rollout} steps."
         )
         c.ppo.batch_size = rollout
+    if steps % rollout:
+        total = math.ceil(steps / rollout) * rollout
+        notices.append(
+            f"PPO trains whole rollouts: train.steps={steps} becomes {total} steps "
+            f"({total // rollout} rollouts of {rollout})."
+        )
     return c, notices
 
 

@@ -131,9 +131,19 @@ def diff_keys(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
 # -- atomic files ----------------------------------------------------------
 
 
-def _tmp_path(path: Path) -> Path:
-    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_umask()  # what open() would give; mkstemp makes 0600 files
+
+
+def _tmp_path(path: Path, suffix: str = ".tmp") -> Path:
+    fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
+    os.chmod(name, _FILE_MODE)
     return Path(name)
 
 
@@ -164,9 +174,7 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
 def atomic_save_model(model: Any, path: str | os.PathLike) -> None:
     """``model.save`` to a temporary ``.zip`` next to ``path``, then ``os.replace``."""
     path = Path(path)
-    fd, name = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.zip", dir=path.parent)
-    os.close(fd)
-    tmp = Path(name)
+    tmp = _tmp_path(path, ".tmp.zip")
     try:
         model.save(tmp)
         os.replace(tmp, path)

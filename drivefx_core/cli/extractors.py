@@ -8,6 +8,7 @@ from typing import Any
 import click
 import gymnasium as gym
 import numpy as np
+import torch
 from rich.console import Console
 from rich.table import Table
 
@@ -36,10 +37,19 @@ def _row(spec: ExtractorSpec) -> dict[str, Any]:
         "status": "ok",
     }
     try:
-        row["params"] = count_parameters(DrivefxExtractor(_space(1, 150), extractor=spec.name))[0]
+        row["params"] = _count_params(spec.name)
     except Exception as exc:  # a plugin's factory bug must not hide the others
         row["status"] = f"build error: {type(exc).__name__}: {exc}"
     return row
+
+
+def _count_params(name: str) -> int:
+    """Parameters of the paper-sized extractor, built on the meta device (no memory, no compute)."""
+    try:
+        with torch.device("meta"):
+            return count_parameters(DrivefxExtractor(_space(1, 150), extractor=name))[0]
+    except Exception:  # some factories do real-tensor work at build time
+        return count_parameters(DrivefxExtractor(_space(1, 150), extractor=name))[0]
 
 
 def extractor_rows(pattern: str = "*") -> list[dict[str, Any]]:
@@ -77,7 +87,8 @@ def list_extractors_command(pattern: str, as_json: bool) -> None:
         click.echo(json.dumps(rows, indent=2))
         return
     table = Table(title=f"drivefx extractors ({pattern})")
-    for col in ("name", "family", "plugin", "params", "pretrained", "adapter", "summary"):
+    table.add_column("name", no_wrap=True)
+    for col in ("family", "plugin", "params", "pretrained", "adapter", "summary"):
         table.add_column(col, overflow="fold")
     for r in rows:
         ok = r["status"] == "ok"

@@ -81,6 +81,8 @@ def make_env(name: str = DEFAULT_SCENARIO, seed: int | None = None, **options: A
     scenario = get_scenario(name)
     check_options(options)
     if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool)):
-        raise ConfigError(f"seed={seed!r} is not valid: it must be an integer or None; pass e.g. seed=0.")
+        raise ConfigError(
+            f"seed={seed!r} is not valid: it must be an integer or None; pass e.g. seed=0."
+        )
     ensure_headless_video_driver(options.get("render_mode"))
     return gymnasium.make(scenario.env_id, seed=seed, **options)

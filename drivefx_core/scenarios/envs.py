@@ -21,6 +21,7 @@ Every env here:
 from __future__ import annotations
 
 import copy
+import os
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -58,7 +59,9 @@ PAPER_REWARD = {
 }
 
 #: Config keys drivefx adds on top of highway-env's.
-DRIVEFX_CONFIG_KEYS = frozenset({"duration", "terminate_off_road", "off_road_reward", "opponents_range"})
+DRIVEFX_CONFIG_KEYS = frozenset(
+    {"duration", "terminate_off_road", "off_road_reward", "opponents_range"}
+)
 
 OBSERVATION_KEYS = frozenset(
     {"type", "observation_shape", "stack_size", "weights", "scaling", "centering_position"}
@@ -68,7 +71,11 @@ OBSERVATION_KEYS = frozenset(
 def _merge_config(scenario_name: str, base_keys: set[str], stack_size: Any, overrides: Any) -> dict:
     """The scenario's config with ``overrides`` merged in, validated."""
     config = get_scenario(scenario_name).env_config()
-    if not isinstance(stack_size, int | np.integer) or isinstance(stack_size, bool) or stack_size < 1:
+    if (
+        not isinstance(stack_size, int | np.integer)
+        or isinstance(stack_size, bool)
+        or stack_size < 1
+    ):
         raise ConfigError(
             f"stack_size={stack_size!r} for scenario {scenario_name!r} is not valid: it must be an "
             f"integer >= 1; pass e.g. stack_size=4."
@@ -135,6 +142,8 @@ class DrivefxEnvMixin:
     SCENARIO: ClassVar[str]
     #: "paper": the scalar reward is the paper's; "stock": the base env's.
     REWARD: ClassVar[str] = "stock"
+    #: base-env config keys this scenario replaces, with the fix to suggest.
+    REPLACED_KEYS: ClassVar[Mapping[str, str]] = {}
 
     def __init__(
         self,
@@ -144,6 +153,12 @@ class DrivefxEnvMixin:
         seed: int | None = None,
     ) -> None:
         ensure_headless_video_driver(render_mode)
+        for key, fix in self.REPLACED_KEYS.items():
+            if config and key in config:
+                raise ConfigError(
+                    f"Config key {key!r} has no effect in scenario {self.SCENARIO!r}: drivefx "
+                    f"replaces it; {fix}."
+                )
         base_keys = set(super().default_config())  # type: ignore[misc]
         full_config = _merge_config(self.SCENARIO, base_keys, stack_size, config)
         # instance copy: AbstractEnv.update_metadata writes into the class dict otherwise
@@ -194,10 +209,10 @@ class DrivefxEnvMixin:
 
     # ---------------------------------------------------------------- running
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if seed is None and self._pending_seed is not None:
+        if seed is None:
             seed = self._pending_seed
-            if self._constructed:  # the construction-time reset does not use it up
-                self._pending_seed = None
+        if self._constructed:  # the first reset by the caller uses the seed up (or overrides it)
+            self._pending_seed = None
         self._episode_steps = 0
         obs, info = super().reset(seed=seed, options=options)  # type: ignore[misc]
         self._max_steps = steps_for(self.config["duration"], self.config["policy_frequency"])
@@ -214,8 +229,6 @@ class DrivefxEnvMixin:
 
     @staticmethod
     def _sdl_driver() -> str | None:
-        import os
-
         return os.environ.get("SDL_VIDEODRIVER")
 
     def _reset(self) -> None:
@@ -235,7 +248,7 @@ class DrivefxEnvMixin:
         if terminated:
             if self.vehicle.crashed:
                 reason = "crash"
-            elif not self.vehicle.on_road:
+            elif self._off_road_ends():
                 reason = "off_road"
             else:
                 reason = "arrived"
@@ -245,10 +258,11 @@ class DrivefxEnvMixin:
         info["episode_step"] = self._episode_steps
         return self._image(obs), float(reward), terminated, truncated, info
 
+    def _off_road_ends(self) -> bool:
+        return bool(self.config.get("terminate_off_road", True) and not self.vehicle.on_road)
+
     def _is_terminated(self) -> bool:
-        vehicle = self.vehicle
-        off_road = self.config.get("terminate_off_road", True) and not vehicle.on_road
-        return bool(vehicle.crashed or off_road or self._has_arrived())
+        return bool(self.vehicle.crashed or self._off_road_ends() or self._has_arrived())
 
     def _is_truncated(self) -> bool:
         return self._episode_steps >= self._max_steps
@@ -322,6 +336,7 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
 
     SCENARIO = "paper"
     REWARD = "paper"
+    REPLACED_KEYS = {"other_vehicles": "set config={'opponents_range': [low, high]} instead"}
 
     def _paper_weights(self) -> Mapping[str, float]:
         return {key: float(self.config[key]) for key in PAPER_REWARD}
@@ -371,7 +386,9 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
         front = IDMVehicle.make_on_lane(
             self.road,
             ("b", "c", lane_index[-1]),
-            longitudinal=rng.uniform(low=0.0, high=self.road.network.get_lane(("b", "c", 0)).length),
+            longitudinal=rng.uniform(
+                low=0.0, high=self.road.network.get_lane(("b", "c", 0)).length
+            ),
             speed=6.0 + rng.uniform(high=3.0),
         )
         self.road.vehicles.append(front)
@@ -412,7 +429,8 @@ class MergeScenarioEnv(DrivefxEnvMixin, MergeEnv):
                 sum(
                     (vehicle.target_speed - vehicle.speed) / vehicle.target_speed
                     for vehicle in self.road.vehicles
-                    if vehicle.lane_index == ("b", "c", 2) and isinstance(vehicle, ControlledVehicle)
+                    if vehicle.lane_index == ("b", "c", 2)
+                    and isinstance(vehicle, ControlledVehicle)
                 )
             ),
         }
@@ -431,11 +449,21 @@ class RoundaboutScenarioEnv(DrivefxEnvMixin, RoundaboutEnv):
     SCENARIO = "roundabout"
 
     def _rewards(self, action: Any) -> dict[str, float]:
-        # as stock roundabout, without the discrete-only lane-change term
+        # Stock roundabout, made to work with a continuous action:
+        # * its speed term is speed_index / 2 over target speeds [0, 8, 16]; a plain Vehicle has
+        #   no speed_index and falls back to MDPVehicle's default [20, 30] m/s grid, giving 0 at
+        #   every roundabout speed. The continuous analogue is speed / 16 clipped to [0, 1].
+        # * its lane-change term tests ``action in [0, 2]`` (an error for a 2-vector): 0 here.
+        if self._is_discrete_meta():
+            high_speed = MDPVehicle.get_speed_index(self.vehicle) / (
+                MDPVehicle.DEFAULT_TARGET_SPEEDS.size - 1
+            )
+        else:
+            top = (self.config["action"].get("speed_range") or [0.0, 16.0])[1]
+            high_speed = float(np.clip(self.vehicle.speed / top, 0.0, 1.0))
         return {
             "collision_reward": float(self.vehicle.crashed),
-            "high_speed_reward": MDPVehicle.get_speed_index(self.vehicle)
-            / (MDPVehicle.DEFAULT_TARGET_SPEEDS.size - 1),
+            "high_speed_reward": float(high_speed),
             "lane_change_reward": float(self._is_discrete_meta() and action in [0, 2]),
             "on_road_reward": float(self.vehicle.on_road),
         }

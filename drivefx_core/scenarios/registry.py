@@ -10,7 +10,6 @@ import copy
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from types import MappingProxyType
 from typing import Any
 
 import gymnasium
@@ -51,9 +50,24 @@ def _observation(centering: tuple[float, float]) -> dict[str, Any]:
     }
 
 
+class FrozenDict(dict):
+    """A read-only dict: hashable-free, but picklable, deep-copyable and JSON-serialisable."""
+
+    def _readonly(self, *args: Any, **kwargs: Any) -> None:
+        raise TypeError(
+            "Scenario configs are read-only; use scenario.env_config() for a mutable copy."
+        )
+
+    __setitem__ = __delitem__ = clear = pop = popitem = setdefault = update = _readonly  # type: ignore[assignment]
+    __ior__ = _readonly  # type: ignore[assignment]
+
+    def __reduce__(self):
+        return (type(self), (dict(self),))
+
+
 def _freeze(value: Any) -> Any:
     if isinstance(value, Mapping):
-        return MappingProxyType({k: _freeze(v) for k, v in value.items()})
+        return FrozenDict({k: _freeze(v) for k, v in value.items()})
     if isinstance(value, list | tuple):
         return tuple(_freeze(v) for v in value)
     return value
@@ -160,7 +174,6 @@ _SCENARIOS: dict[str, Scenario] = {
                 "lane_centering_reward": 2.0,
                 "action_reward": -0.3,
                 "opponents_range": [1, 5],
-                "other_vehicles": 5,
                 "terminate_off_road": True,
             },
         ),
@@ -172,7 +185,7 @@ _SCENARIOS: dict[str, Scenario] = {
             entry_point=f"{_ENVS}:HighwayScenarioEnv",
             action="continuous steering in [-1, 1] -> [-45, 45] deg; speed fixed at 25 m/s",
             action_space="Box(-1.0, 1.0, (1,), float32)",
-            reward="stock highway-env (normalised speed + right lane, 0 on crash/off road)",
+            reward="stock highway-fast: lmap(-1 crash + 0.1 right lane + 0.4 speed) x on_road",
             policy_frequency=POLICY_FREQUENCY,
             simulation_frequency=SIMULATION_FREQUENCY,
             duration_s=30.0,
@@ -193,7 +206,7 @@ _SCENARIOS: dict[str, Scenario] = {
             entry_point=f"{_ENVS}:MergeScenarioEnv",
             action="continuous steering in [-1, 1] -> [-45, 45] deg; speed fixed at 30 m/s",
             action_space="Box(-1.0, 1.0, (1,), float32)",
-            reward="stock highway-env merge (normalised; lane-change term 0 for continuous steering)",
+            reward="stock merge (normalised; lane-change term 0) x on_road",
             policy_frequency=POLICY_FREQUENCY,
             simulation_frequency=SIMULATION_FREQUENCY,
             duration_s=20.0,
@@ -215,7 +228,7 @@ _SCENARIOS: dict[str, Scenario] = {
             action="continuous [acceleration, steering] in [-1, 1]^2 -> [-5, 5] m/s^2, "
             "[-45, 45] deg; speed kept in [0, 16] m/s",
             action_space="Box(-1.0, 1.0, (2,), float32)",
-            reward="stock highway-env roundabout (normalised speed, 0 on crash/off road)",
+            reward="stock roundabout: lmap(-1 crash + 0.2 speed/16 m/s) x on_road",
             policy_frequency=POLICY_FREQUENCY,
             simulation_frequency=SIMULATION_FREQUENCY,
             duration_s=11.0,

@@ -34,7 +34,9 @@ MARKING_COLOR: tuple[int, int, int] = (255, 255, 255)  # WorldSurface.WHITE
 HEADLESS_DRIVER = "offscreen"
 
 
-def grey_level(rgb: tuple[int, int, int], weights: tuple[float, float, float] = GREY_WEIGHTS) -> int:
+def grey_level(
+    rgb: tuple[int, int, int], weights: tuple[float, float, float] = GREY_WEIGHTS
+) -> int:
     """Grey value highway-env's ``GrayscaleObservation`` gives ``rgb`` with ``weights``."""
     value = sum(c * w for c, w in zip(rgb, weights, strict=True))
     return int(min(max(value, 0.0), 255.0))

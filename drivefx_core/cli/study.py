@@ -1,0 +1,177 @@
+"""``drivefx train``, ``drivefx compare`` and ``drivefx evaluate``.
+
+Every input problem is a :class:`~drivefx_core.errors.DrivefxError` raised before
+anything trains; the ``drivefx`` group prints it as one line (exit status 2).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import click
+
+from drivefx_core.errors import ConfigError, DrivefxError
+
+_SET_HELP = "Override one config key, e.g. --set ppo.learning_rate=1e-4 (repeatable; docs/configuration.md)."
+
+
+def _int(value: str | None, what: str) -> int | None:
+    """Parse an integer option ourselves, so a bad value is a one-line error."""
+    if value is None:
+        return None
+    try:
+        number = int(str(value).replace("_", ""))
+    except ValueError:
+        raise ConfigError(f"{what} must be a positive integer, got {value!r}.") from None
+    if number < 1:
+        raise ConfigError(f"{what} must be a positive integer, got {value!r}.")
+    return number
+
+
+def _seed(value: str | None) -> int | None:
+    if value is None:
+        return None
+    try:
+        return int(value)
+    except ValueError:
+        raise ConfigError(f"--seed must be an integer in [0, 999], got {value!r}.") from None
+
+
+def _console():
+    from rich.console import Console
+
+    console = Console()
+    # not a terminal (a pipe, a log file): do not squeeze the table into 80 columns
+    return console if console.is_terminal else Console(width=160)
+
+
+def _echo_notices(notices: Sequence[str]) -> None:
+    for n in notices:
+        click.echo(f"Notice: {n}")
+
+
+def _fmt(x: Any, nd: int = 2) -> str:
+    return "n/a" if x is None else f"{x:.{nd}f}"
+
+
+def _result_line(res) -> str:
+    where = f"{res.label} seed {res.seed}"
+    if res.state != "done":
+        return f"  FAILED  {where}: {res.error} (see {res.out}/error.txt)"
+    ev = res.evaluation or {}
+    tag = "skipped (done before)" if res.skipped else (
+        f"resumed from step {res.resumed_from}" if res.resumed_from else "trained"
+    )
+    return (
+        f"  done    {where}: return {_fmt(ev.get('mean_return'))}, survival "
+        f"{_fmt(ev.get('mean_survival_s'), 1)} s, crash {_fmt(ev.get('crash_rate'))}, "
+        f"train {_fmt(res.train_seconds, 1)} s [{tag}]"
+    )
+
+
+@click.command("train")
+@click.argument("extractor")
+@click.option("--scenario", help="Scenario name (drivefx scenarios); default: env.scenario = paper.")
+@click.option("--steps", help="Training steps (train.steps).")
+@click.option("--seed", help="Trial seed in [0, 999] (default 0).")
+@click.option("--out", help="Trial folder (default runs/<extractor>_seed<K>).")
+@click.option("--config", "config_file", help="TOML or YAML config file.")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=_SET_HELP)
+@click.option("--progress/--no-progress", default=True, help="Rich progress bar (on a terminal).")
+def train_command(extractor, scenario, steps, seed, out, config_file, sets, progress):
+    """Train PPO with one EXTRACTOR and evaluate it (rerun the same command to resume)."""
+    from drivefx_core.study import plan_train
+    from drivefx_core.trial import is_done, run_trial
+
+    spec = plan_train(
+        extractor, steps=_int(steps, "--steps"), seed=_seed(seed), scenario=scenario, out=out,
+        config=config_file, sets=sets, command=sys.argv, progress=progress,
+    )
+    _echo_notices(spec.notices)
+    cfg = spec.config
+    state = "already done, nothing to train" if is_done(spec.out) else "training"
+    click.echo(
+        f"Trial {spec.out}: {spec.label} seed {spec.seed}, scenario {cfg['env']['scenario']}, "
+        f"{cfg['train']['steps']:,} steps ({state})."
+    )
+    res = run_trial(spec)
+    click.echo(_result_line(res))
+    if res.state != "done":
+        raise DrivefxError(
+            f"trial {spec.out} failed: {res.error}; details in {spec.out}/error.txt, rerun to resume."
+        )
+    click.echo(f"Evaluation: {spec.out}/evaluation.json")
+
+
+@click.command("compare")
+@click.argument("extractors", nargs=-1)
+@click.option("--steps", help="Training steps per trial (train.steps).")
+@click.option("--seeds", help="Seeds per extractor: 0..K-1 (study.seeds).")
+@click.option("--scenario", help="Scenario name (env.scenario, default paper).")
+@click.option("--out", help="Study folder (default studies/<scenario>_<steps>).")
+@click.option("--pretrained", is_flag=True, default=None,
+              help="Pretrained variants where weights exist (paper Fig. 7); sam_msnet has none.")
+@click.option("--config", "config_file", help="TOML or YAML config file (e.g. configs/paper.toml).")
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=_SET_HELP)
+@click.option("--progress/--no-progress", default=True, help="Rich progress bar (on a terminal).")
+def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_file, sets, progress):
+    """Train and evaluate every EXTRACTOR x seed, then summarise (default: the paper's four).
+
+    Rerunning the same command skips finished trials and resumes the others.
+    """
+    from drivefx_core.study import plan_study, run_study
+
+    plan = plan_study(
+        list(extractors) or None, steps=_int(steps, "--steps"), seeds=_int(seeds, "--seeds"),
+        scenario=scenario, out=out, config=config_file, sets=sets, pretrained=pretrained,
+        command=sys.argv, progress=progress,
+    )
+    _echo_notices(plan.notices)
+    n, todo = len(plan.specs), len(plan.pending)
+    click.echo(
+        f"Study {plan.out}: {len(plan.arms)} extractor(s) x {len(plan.seeds)} seed(s) = {n} trial(s) "
+        f"on {plan.config.env.scenario}, {plan.config.train.steps:,} steps each; "
+        f"{n - todo} done already, {todo} to run."
+    )
+    summary = run_study(plan, on_result=lambda r: click.echo(_result_line(r)))
+    console = _console()
+    console.print(summary.rich_table())
+    click.echo(f"Summary: {plan.out}/summary.csv, {plan.out}/summary.md")
+    if summary.missing:
+        lines = ", ".join(f"{m['label']} seed {m['seed']} ({m['state']})" for m in summary.missing)
+        raise DrivefxError(
+            f"{len(summary.missing)} trial(s) not done: {lines}; see summary.md and each error.txt, "
+            "then rerun the same command to retry them."
+        )
+
+
+@click.command("evaluate")
+@click.argument("run")
+@click.option("--episodes", help="Episodes (default: the trial's eval.episodes).")
+@click.option("--out", help="Write the evaluation JSON here.")
+def evaluate_command(run, episodes, out):
+    """Evaluate the model.zip of trial folder RUN on its fixed evaluation seeds."""
+    from rich.table import Table
+
+    from drivefx_core.study import evaluate_run
+
+    ev = evaluate_run(run, episodes=_int(episodes, "--episodes"), out=out)
+    table = Table(title=f"{run}: {ev.n_episodes} episodes of {ev.scenario} (deterministic)")
+    for h in ("seed", "steps", "survival s", "return", "end"):
+        table.add_column(h, justify="right")
+    for e in ev.episodes:
+        table.add_row(str(e.seed), str(e.steps), f"{e.survival_s:.1f}", f"{e.episode_return:.2f}",
+                      e.termination_reason)
+    console = _console()
+    console.print(table)
+    click.echo(
+        f"mean return {ev.mean_return:.3f} (sd {ev.std_return:.3f}), mean survival "
+        f"{ev.mean_survival_s:.2f} s, crash rate {ev.crash_rate:.2f}, off-road rate {ev.off_road_rate:.2f}"
+    )
+    if out:
+        click.echo(f"Wrote {out}")
+
+
+__all__ = ["compare_command", "evaluate_command", "train_command"]

@@ -1,0 +1,817 @@
+"""Studies: every (extractor, seed) trial of a comparison, resumable, and their summary.
+
+Python API (what ``drivefx train`` / ``drivefx compare`` call)::
+
+    from drivefx_core.study import compare
+    summary = compare(["nature_cnn", "sam_msnet"], steps=20_000, seeds=3, scenario="paper",
+                      out="studies/demo", overrides={"ppo.n_steps": 512})
+    print(summary.to_markdown())
+
+Folder of a study::
+
+    <out>/study.json            settings, fingerprint, arms, seeds, trials, every command line
+    <out>/summary.csv|.md       one row per extractor (arm): seeds done, return and survival
+                                mean with 95% t-interval over seeds, crash/off-road rates, time
+    <out>/<arm>/seed_<k>/       one trial folder each (see drivefx_core.trial)
+
+Rules for a rerun into an existing folder: finished trials are skipped, the others
+resume from their last checkpoint. The settings that decide results (everything but
+``study.*`` and the cosmetic ``train.progress``/``checkpoint_freq``/``keep_checkpoints``/
+``torch_threads``) must be identical, otherwise the run is refused before training;
+with identical settings new extractors or seeds may be added to the study.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import math
+import os
+import statistics
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from drivefx_core.config import (
+    PAPER_EXTRACTORS,
+    Config,
+    check_trial_seed,
+    fingerprint_settings,
+    load_config,
+    resolve_rollout,
+)
+from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
+from drivefx_core.evaluation import env_options
+from drivefx_core.provenance import (
+    atomic_write_json,
+    atomic_write_text,
+    command_line,
+    diff_keys,
+    fingerprint,
+    now_iso,
+    pid_alive,
+    read_json,
+    versions,
+)
+from drivefx_core.trial import (
+    TrialResult,
+    TrialSpec,
+    arm_folder,
+    arm_label,
+    check_trial_folder,
+    is_done,
+    make_trial_spec,
+    read_result,
+    run_trial,
+)
+
+STUDY_FILE = "study.json"
+SUMMARY_CSV = "summary.csv"
+SUMMARY_MD = "summary.md"
+LOCK_FILE = "study.lock"
+STUDY_FORMAT = 1
+
+ConfigSource = str | os.PathLike | Config | Mapping[str, Any] | None
+
+
+# -- executors ---------------------------------------------------------------
+
+
+class Executor(Protocol):
+    """Runs trials. Each must be run with :func:`drivefx_core.trial.run_trial` (same folders)."""
+
+    def run(
+        self, specs: Sequence[TrialSpec], on_result: Callable[[TrialResult], None] | None = None
+    ) -> list[TrialResult]: ...
+
+
+class LocalExecutor:
+    """Run trials one after another in this process."""
+
+    def run(
+        self, specs: Sequence[TrialSpec], on_result: Callable[[TrialResult], None] | None = None
+    ) -> list[TrialResult]:
+        results = []
+        for spec in specs:
+            res = run_trial(spec)
+            results.append(res)
+            if on_result is not None:
+                on_result(res)
+        return results
+
+
+# -- planning and validation -------------------------------------------------
+
+
+@dataclass
+class Arm:
+    """One summary row: an extractor, with or without pretrained weights."""
+
+    label: str
+    extractor: str
+    pretrained: bool
+    folder: str
+
+
+@dataclass
+class StudyPlan:
+    out: Path
+    config: Config  # resolved (n_steps/batch_size fitted to the run)
+    arms: list[Arm]
+    seeds: list[int]
+    specs: list[TrialSpec]
+    notices: list[str] = field(default_factory=list)
+    settings: dict[str, Any] = field(default_factory=dict)
+    command: list[str] = field(default_factory=list)
+
+    @property
+    def pending(self) -> list[TrialSpec]:
+        return [s for s in self.specs if not is_done(s.out)]
+
+
+def build_config(
+    config: ConfigSource = None,
+    *,
+    sets: Sequence[str] = (),
+    overrides: Mapping[str, Any] | None = None,
+    flags: Mapping[str, Any] | None = None,
+) -> Config:
+    """A validated config from a file path, a :class:`Config`, or a dict, plus overrides."""
+    if isinstance(config, Config):
+        base: Any = config.to_dict()
+        path = None
+    elif isinstance(config, Mapping):
+        base, path = dict(config), None
+    else:
+        base, path = None, config
+    if base is not None:
+        from drivefx_core.config import deep_merge, normalise_overrides
+
+        Config.from_dict(base, source="config")
+        merged = deep_merge(base, normalise_overrides(overrides)) if overrides else base
+        return load_config(None, sets, merged, flags)
+    return load_config(path, sets, overrides, flags)
+
+
+def _positive_int(value: Any, what: str) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{what} must be a positive integer, got {value!r}.")
+    return value
+
+
+def check_out_dir(out: str | os.PathLike, *, what: str = "output folder") -> Path:
+    """Refuse an output path that is a file or cannot be written; create the folder."""
+    p = Path(out).expanduser()
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{what} {str(p)!r} is a file, not a folder; pass a folder path with --out.")
+    parent = p
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"{what} {str(p)!r} cannot be created: {str(parent)!r} is a file.")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".drivefx-write-test-", dir=p)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(
+            f"{what} {str(p)!r} is not writable ({exc.strerror or type(exc).__name__}); "
+            "choose another --out folder."
+        ) from None
+    return p
+
+
+def _check_option_names(name: str, kwargs: Mapping[str, Any]) -> None:
+    from drivefx_core.extractor import CORE_OPTIONS
+    from drivefx_core.registry import get_registry
+
+    spec = get_registry().get(name)
+    accepted = list(CORE_OPTIONS) + sorted(spec.options)
+    for key in kwargs:
+        if key not in accepted:
+            raise ConfigError(
+                f"extractor {name!r} has no option {key!r}.{did_you_mean(key, accepted)} "
+                f"Its options: {', '.join(accepted)}. Set an option for one extractor only with "
+                f"extractors.{name}.<option>=VALUE."
+            )
+
+
+def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs_space: Any) -> None:
+    """Everything about one extractor that can fail, checked without training.
+
+    The registry name, option names (``policy_kwargs``), pretrained weights on disk,
+    and one real build on the scenario's observation space (factories check values).
+    """
+    from drivefx_core.extractor import DrivefxExtractor, loading_saved_model, policy_kwargs
+    from drivefx_core.registry import get_registry
+    from drivefx_core.weights import locate_weights
+
+    spec = get_registry().get(name)
+    _check_option_names(spec.name, kwargs)
+    policy_kwargs(spec.name, net_arch=config.net_arch(), **dict(kwargs))
+    if kwargs.get("pretrained") or kwargs.get("weights"):
+        locate_weights(spec, kwargs.get("weights"))
+    try:
+        import torch
+
+        with torch.no_grad(), loading_saved_model():
+            DrivefxExtractor(obs_space, extractor=spec.name, **dict(kwargs))
+    except DrivefxError:
+        raise
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ConfigError(
+            f"extractor {name!r} cannot be built with options {dict(kwargs)}: "
+            f"{type(exc).__name__}: {first}"
+        ) from None
+
+
+def _observation_space(config: Config) -> Any:
+    from drivefx_core.scenarios import make_env
+
+    env = make_env(config.env.scenario, **env_options(config.env.stack_size, config.env.config))
+    try:
+        return env.observation_space
+    finally:
+        env.close()
+
+
+def default_study_dir(config: Config) -> Path:
+    """``studies/<scenario>_<steps>`` (``-pretrained`` appended for pretrained studies)."""
+    suffix = "-pretrained" if config.study.pretrained else ""
+    return Path("studies") / f"{config.env.scenario}_{config.train.steps}{suffix}"
+
+
+def study_settings(config: Config) -> dict[str, Any]:
+    """What every trial of a study shares; a rerun must match it exactly."""
+    return {**fingerprint_settings(config), "extractor": asdict(config.extractor)}
+
+
+def plan_study(
+    extractors: Sequence[str] | None = None,
+    *,
+    steps: int | None = None,
+    seeds: int | None = None,
+    scenario: str | None = None,
+    out: str | os.PathLike | None = None,
+    config: ConfigSource = None,
+    sets: Sequence[str] = (),
+    overrides: Mapping[str, Any] | None = None,
+    pretrained: bool | None = None,
+    command: Sequence[str] | None = None,
+    progress: bool = False,
+) -> StudyPlan:
+    """Validate everything and list the trials; nothing trains. Raises ``DrivefxError``."""
+    _positive_int(steps, "--steps")
+    _positive_int(seeds, "--seeds")
+    if extractors is not None and isinstance(extractors, str):
+        extractors = [extractors]
+    flags = {
+        "train.steps": steps,
+        "study.seeds": seeds,
+        "env.scenario": scenario,
+        "study.extractors": list(extractors) if extractors else None,
+        "study.pretrained": pretrained,
+    }
+    cfg = build_config(config, sets=sets, overrides=overrides, flags=flags)
+    from drivefx_core.scenarios import get_scenario
+
+    cfg.env.scenario = get_scenario(cfg.env.scenario).name
+    cfg, notices = resolve_rollout(cfg)
+    from drivefx_core.registry import get_registry
+
+    registry = get_registry()
+    names = []
+    for n in cfg.study.extractors:
+        name = registry.get(n).name
+        if name not in names:
+            names.append(name)
+    for n in cfg.extractors:
+        if n not in names:
+            try:
+                registry.get(n)
+            except DrivefxError:
+                raise ConfigError(
+                    f"extractors.{n}: unknown extractor {n!r}.{did_you_mean(n, registry.names())}"
+                ) from None
+    obs_space = _observation_space(cfg)
+    arms: list[Arm] = []
+    pre_args: dict[str, bool | None] = {}
+    for name in names:
+        want = cfg.study.pretrained
+        has = registry.get(name).pretrained is not None
+        if want and not has:
+            notices.append(
+                f"{name} has no pretrained weights: it trains from scratch (as in the paper's Fig. 7)."
+            )
+        pre_arg = True if (want and has) else None
+        kwargs = cfg.extractor_kwargs(name, pretrained=pre_arg)
+        validate_extractor(name, kwargs, cfg, obs_space)
+        pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
+        arms.append(Arm(arm_label(name, pre), name, pre, arm_folder(name, pre)))
+        pre_args[name] = pre_arg
+    seed_list = [check_trial_seed(cfg.study.first_seed + i) for i in range(cfg.study.seeds)]
+    if out is None:
+        out = default_study_dir(cfg)
+    out_p = Path(out).expanduser()
+    argv = list(command) if command is not None else command_line()
+    specs: list[TrialSpec] = []
+    total = len(arms) * len(seed_list)
+    for a in arms:
+        for s in seed_list:
+            specs.append(
+                make_trial_spec(
+                    a.extractor, s, out_p / a.folder / f"seed_{s}", cfg,
+                    pretrained=pre_args[a.extractor],
+                    notices=notices, command=argv, progress=progress,
+                    description=f"[{len(specs) + 1}/{total}] {a.label} seed {s}",
+                )
+            )
+    plan = StudyPlan(out_p, cfg, arms, seed_list, specs, notices, study_settings(cfg), argv)
+    _check_existing_study(plan)
+    check_out_dir(out_p)
+    return plan
+
+
+def _check_existing_study(plan: StudyPlan) -> None:
+    out = plan.out
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"output folder {str(out)!r} is a file, not a folder; pass a folder path with --out.")
+    old = read_json(out / STUDY_FILE)
+    if old is None:
+        if (out / STUDY_FILE).exists():
+            raise ConfigError(f"{str(out / STUDY_FILE)!r} is unreadable; use another --out folder.")
+        if (out / "config.json").exists():
+            raise ConfigError(
+                f"{str(out)!r} is a trial folder (drivefx train); give the study its own --out folder."
+            )
+    elif old.get("settings_fingerprint") != fingerprint(plan.settings):
+        diffs = diff_keys(old.get("settings", {}), plan.settings)
+        what = "; ".join(diffs[:3]) + (f"; +{len(diffs) - 3} more" if len(diffs) > 3 else "")
+        raise ConfigError(
+            f"study {str(out)!r} was run with other settings ({what or 'fingerprint differs'}); "
+            "rerun with the same settings to resume or extend it, or use another --out folder."
+        )
+    for spec in plan.specs:
+        check_trial_folder(spec)
+    lock = read_json(out / LOCK_FILE)
+    if lock and lock.get("pid") != os.getpid() and pid_alive(int(lock.get("pid", 0))) \
+            and lock.get("host") == _host():
+        raise ConfigError(
+            f"study {str(out)!r} is being run by another drivefx process (pid {lock['pid']}); "
+            "wait for it or stop it first."
+        )
+
+
+def _host() -> str:
+    import socket
+
+    return socket.gethostname()
+
+
+# -- running -----------------------------------------------------------------
+
+
+def write_study_record(plan: StudyPlan) -> dict[str, Any]:
+    """Create or extend ``study.json`` (arms, seeds and trials are the union over runs)."""
+    path = plan.out / STUDY_FILE
+    old = read_json(path) or {}
+    arms = {a["label"]: a for a in old.get("arms", [])}
+    for a in plan.arms:
+        arms.setdefault(a.label, asdict(a))
+    trials = {(t["label"], t["seed"]): t for t in old.get("trials", [])}
+    for s in plan.specs:
+        trials.setdefault(
+            (s.label, s.seed),
+            {"label": s.label, "extractor": s.extractor, "seed": s.seed,
+             "folder": str(Path(s.out).relative_to(plan.out)), "fingerprint": s.fingerprint},
+        )
+    seeds = sorted(set(old.get("seeds", [])) | set(plan.seeds))
+    record = {
+        "format": STUDY_FORMAT,
+        "created": old.get("created", now_iso()),
+        "updated": now_iso(),
+        "scenario": plan.config.env.scenario,
+        "steps": plan.config.train.steps,
+        "arms": list(arms.values()),
+        "seeds": seeds,
+        "trials": sorted(trials.values(), key=lambda t: (list(arms).index(t["label"]), t["seed"])),
+        "settings_fingerprint": fingerprint(plan.settings),
+        "settings": plan.settings,
+        "notices": sorted(set(old.get("notices", [])) | set(plan.notices)),
+        "config": plan.config.to_dict(),
+        "commands": [*old.get("commands", []), {"time": now_iso(), "argv": plan.command}],
+        "versions": versions(),
+    }
+    atomic_write_json(path, record)
+    return record
+
+
+@contextlib.contextmanager
+def _study_lock(out: Path):
+    path = out / LOCK_FILE
+    atomic_write_json(path, {"pid": os.getpid(), "host": _host(), "since": now_iso()})
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            lock = read_json(path) or {}
+            if lock.get("pid") == os.getpid():
+                path.unlink()
+
+
+def run_study(
+    plan: StudyPlan,
+    executor: Executor | None = None,
+    on_result: Callable[[TrialResult], None] | None = None,
+) -> Summary:
+    """Run the plan's unfinished trials with ``executor`` and write the summary files."""
+    executor = executor or LocalExecutor()
+    write_study_record(plan)
+    with _study_lock(plan.out):
+        try:
+            executor.run(plan.specs, on_result)
+        finally:
+            summary = summarize(plan.out)
+            summary.write()
+    return summary
+
+
+def compare(
+    extractors: Sequence[str] | None = None,
+    *,
+    steps: int | None = None,
+    seeds: int | None = None,
+    scenario: str | None = None,
+    out: str | os.PathLike | None = None,
+    config: ConfigSource = None,
+    sets: Sequence[str] = (),
+    overrides: Mapping[str, Any] | None = None,
+    pretrained: bool | None = None,
+    executor: Executor | None = None,
+    progress: bool = False,
+    on_result: Callable[[TrialResult], None] | None = None,
+    command: Sequence[str] | None = None,
+) -> Summary:
+    """Train and evaluate every (extractor, seed) and summarise them; resumable.
+
+    :param extractors: registered names; ``None``: ``study.extractors`` (the paper's four).
+    :param steps: training steps per trial (``train.steps``).
+    :param seeds: number of seeds per extractor (``study.seeds``), seeds 0..K-1.
+    :param scenario: scenario name (``env.scenario``).
+    :param out: the study folder.
+    :param config: a TOML/YAML path, a :class:`~drivefx_core.config.Config` or a dict.
+    :param sets: ``--set`` strings (``"ppo.n_steps=256"``).
+    :param overrides: a dict of dotted or nested keys, e.g. ``{"ppo.learning_rate": 1e-4}``.
+    :param pretrained: pretrained variants where weights exist (the paper's Fig. 7).
+    :param executor: defaults to :class:`LocalExecutor`.
+    """
+    plan = plan_study(
+        extractors, steps=steps, seeds=seeds, scenario=scenario, out=out, config=config,
+        sets=sets, overrides=overrides, pretrained=pretrained,
+        command=command if command is not None else ["python-api:compare"], progress=progress,
+    )
+    return run_study(plan, executor, on_result)
+
+
+def plan_train(
+    extractor: str,
+    *,
+    steps: int | None = None,
+    seed: int | None = None,
+    scenario: str | None = None,
+    out: str | os.PathLike | None = None,
+    config: ConfigSource = None,
+    sets: Sequence[str] = (),
+    overrides: Mapping[str, Any] | None = None,
+    command: Sequence[str] | None = None,
+    progress: bool = False,
+) -> TrialSpec:
+    """Validate a single trial (``drivefx train``) and return its spec; nothing trains."""
+    _positive_int(steps, "--steps")
+    seed = check_trial_seed(0 if seed is None else seed)
+    cfg = build_config(config, sets=sets, overrides=overrides,
+                       flags={"train.steps": steps, "env.scenario": scenario})
+    from drivefx_core.registry import get_registry
+    from drivefx_core.scenarios import get_scenario
+
+    cfg.env.scenario = get_scenario(cfg.env.scenario).name
+    cfg, notices = resolve_rollout(cfg)
+    name = get_registry().get(extractor).name
+    kwargs = cfg.extractor_kwargs(name)
+    validate_extractor(name, kwargs, cfg, _observation_space(cfg))
+    pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
+    if out is None:
+        out = Path("runs") / f"{arm_folder(name, pre)}_seed{seed}"
+    spec = make_trial_spec(
+        name, seed, Path(out).expanduser(), cfg, notices=notices,
+        command=list(command) if command is not None else command_line(), progress=progress,
+    )
+    check_trial_folder(spec)
+    check_out_dir(spec.out, what="trial folder")
+    return spec
+
+
+def train(extractor: str, **kwargs: Any) -> TrialResult:
+    """Train and evaluate one trial (``plan_train`` arguments); resumes an unfinished folder."""
+    kwargs.setdefault("command", ["python-api:train"])
+    return run_trial(plan_train(extractor, **kwargs))
+
+
+# -- summary -----------------------------------------------------------------
+
+# two-sided 95% Student t critical values by degrees of freedom
+_T95 = {
+    1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
+    10: 2.228, 11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110,
+    18: 2.101, 19: 2.093, 20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060,
+    26: 2.056, 27: 2.052, 28: 2.048, 29: 2.045, 30: 2.042, 40: 2.021, 60: 2.000, 120: 1.980,
+}
+
+
+def t95(df: int) -> float:
+    """Two-sided 95% t quantile (the table value at or below ``df``: conservative)."""
+    if df < 1:
+        raise ValueError("df must be >= 1")
+    keys = [k for k in _T95 if k <= df]
+    return _T95[max(keys)] if df <= 120 else 1.960
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float, tuple[float, float] | None]:
+    """Mean and 95% t-interval over ``values`` (``None`` with fewer than 2 values)."""
+    if not values:
+        return math.nan, None
+    m = float(statistics.fmean(values))
+    if len(values) < 2:
+        return m, None
+    half = t95(len(values) - 1) * statistics.stdev(values) / math.sqrt(len(values))
+    return m, (m - half, m + half)
+
+
+@dataclass
+class SummaryRow:
+    label: str
+    extractor: str
+    pretrained: bool
+    seeds_done: int
+    seeds_total: int
+    return_mean: float
+    return_ci: tuple[float, float] | None
+    survival_s_mean: float
+    survival_s_ci: tuple[float, float] | None
+    crash_rate: float
+    off_road_rate: float
+    train_time_s_mean: float
+    per_seed: dict[int, dict[str, float]] = field(default_factory=dict)
+
+
+@dataclass
+class Summary:
+    """One row per arm (extractor), computed from the trial folders of a study."""
+
+    out: str
+    scenario: str
+    steps: int
+    episodes: int
+    rows: list[SummaryRow]
+    missing: list[dict[str, Any]]  # trials not done: label, seed, state, error, folder
+
+    def row(self, label: str) -> SummaryRow:
+        for r in self.rows:
+            if r.label == label:
+                return r
+        raise KeyError(label)
+
+    CSV_FIELDS = (
+        "extractor", "base_extractor", "pretrained", "seeds_done", "seeds_total",
+        "return_mean", "return_ci95_low", "return_ci95_high",
+        "survival_s_mean", "survival_s_ci95_low", "survival_s_ci95_high",
+        "crash_rate", "off_road_rate", "train_time_s_mean", "not_done",
+    )
+
+    def csv_rows(self) -> list[dict[str, Any]]:
+        out = []
+        for r in self.rows:
+            missing = [f"seed {m['seed']}: {m['state']}" for m in self.missing if m["label"] == r.label]
+            out.append({
+                "extractor": r.label,
+                "base_extractor": r.extractor,
+                "pretrained": r.pretrained,
+                "seeds_done": r.seeds_done,
+                "seeds_total": r.seeds_total,
+                "return_mean": _num(r.return_mean),
+                "return_ci95_low": _ci(r.return_ci, 0),
+                "return_ci95_high": _ci(r.return_ci, 1),
+                "survival_s_mean": _num(r.survival_s_mean),
+                "survival_s_ci95_low": _ci(r.survival_s_ci, 0),
+                "survival_s_ci95_high": _ci(r.survival_s_ci, 1),
+                "crash_rate": _num(r.crash_rate),
+                "off_road_rate": _num(r.off_road_rate),
+                "train_time_s_mean": _num(r.train_time_s_mean),
+                "not_done": "; ".join(missing),
+            })
+        return out
+
+    def to_csv(self) -> str:
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=list(self.CSV_FIELDS), lineterminator="\n")
+        w.writeheader()
+        w.writerows(self.csv_rows())
+        return buf.getvalue()
+
+    def table_rows(self) -> list[list[str]]:
+        """Display cells: extractor, seeds, return, survival, crash, off-road, train time."""
+        out = []
+        for r in self.rows:
+            out.append([
+                r.label,
+                f"{r.seeds_done}/{r.seeds_total}",
+                _fmt_ci(r.return_mean, r.return_ci, 2),
+                _fmt_ci(r.survival_s_mean, r.survival_s_ci, 1),
+                _pct(r.crash_rate),
+                _pct(r.off_road_rate),
+                "n/a" if math.isnan(r.train_time_s_mean) else _duration(r.train_time_s_mean),
+            ])
+        return out
+
+    HEADERS = ("extractor", "seeds done", "return (95% CI)", "survival s (95% CI)",
+               "crash rate", "off-road rate", "train time")
+
+    def to_markdown(self) -> str:
+        lines = [
+            f"# Study summary: {self.scenario}, {self.steps:,} steps",
+            "",
+            f"Mean over seeds of each trial's evaluation ({self.episodes} episodes, deterministic "
+            "actions, fixed evaluation seeds); 95% CI is a Student t-interval over seeds "
+            "(n/a with one seed).",
+            "",
+            "| " + " | ".join(self.HEADERS) + " |",
+            "|" + "|".join("---" for _ in self.HEADERS) + "|",
+        ]
+        lines += ["| " + " | ".join(cells) + " |" for cells in self.table_rows()]
+        if self.missing:
+            lines += ["", "## Failed or missing trials", ""]
+            for m in self.missing:
+                err = f": {m['error']}" if m.get("error") else ""
+                lines.append(f"- {m['label']} seed {m['seed']} ({m['folder']}): {m['state']}{err}")
+        return "\n".join(lines) + "\n"
+
+    def rich_table(self):
+        from rich.table import Table
+
+        t = Table(title=f"{self.scenario}, {self.steps:,} steps, {self.episodes} eval episodes")
+        for h in self.HEADERS:
+            t.add_column(h, justify="left" if h == "extractor" else "right",
+                         no_wrap=h == "extractor")
+        for cells in self.table_rows():
+            t.add_row(*cells)
+        return t
+
+    def write(self) -> None:
+        out = Path(self.out)
+        atomic_write_text(out / SUMMARY_CSV, self.to_csv())
+        atomic_write_text(out / SUMMARY_MD, self.to_markdown())
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _num(x: float) -> Any:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else repr(float(x))
+
+
+def _ci(ci: tuple[float, float] | None, i: int) -> str:
+    return "n/a" if ci is None else repr(float(ci[i]))
+
+
+def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int) -> str:
+    if math.isnan(m):
+        return "n/a"
+    if ci is None:
+        return f"{m:.{nd}f} (CI n/a)"
+    return f"{m:.{nd}f} [{ci[0]:.{nd}f}, {ci[1]:.{nd}f}]"
+
+
+def _pct(x: float) -> str:
+    return "n/a" if math.isnan(x) else f"{100 * x:.0f}%"
+
+
+def _duration(s: float) -> str:
+    if s < 120:
+        return f"{s:.1f} s"
+    if s < 7200:
+        return f"{s / 60:.1f} min"
+    return f"{s / 3600:.1f} h"
+
+
+def summarize(out: str | os.PathLike) -> Summary:
+    """The summary of the study in ``out``, read from its trial folders."""
+    out = Path(out)
+    study = read_json(out / STUDY_FILE)
+    if study is None:
+        raise ConfigError(f"{str(out)!r} is not a study folder (no readable study.json).")
+    rows: list[SummaryRow] = []
+    missing: list[dict[str, Any]] = []
+    for arm in study.get("arms", []):
+        label = arm["label"]
+        trials = [t for t in study.get("trials", []) if t["label"] == label]
+        per_seed: dict[int, dict[str, float]] = {}
+        for t in trials:
+            folder = out / t["folder"]
+            res = read_result(folder, label, arm["extractor"], t["seed"])
+            if res.done and res.evaluation is not None:
+                per_seed[t["seed"]] = {**res.evaluation, "train_seconds": res.train_seconds or math.nan}
+            else:
+                missing.append({"label": label, "seed": t["seed"], "state": res.state,
+                                "error": res.error, "folder": t["folder"]})
+        vals = list(per_seed.values())
+        r_mean, r_ci = mean_ci([v["mean_return"] for v in vals])
+        s_mean, s_ci = mean_ci([v["mean_survival_s"] for v in vals])
+        rows.append(SummaryRow(
+            label=label, extractor=arm["extractor"], pretrained=bool(arm.get("pretrained")),
+            seeds_done=len(vals), seeds_total=len(trials),
+            return_mean=r_mean, return_ci=r_ci, survival_s_mean=s_mean, survival_s_ci=s_ci,
+            crash_rate=mean_ci([v["crash_rate"] for v in vals])[0],
+            off_road_rate=mean_ci([v["off_road_rate"] for v in vals])[0],
+            train_time_s_mean=mean_ci([v["train_seconds"] for v in vals])[0],
+            per_seed=per_seed,
+        ))
+    cfg = study.get("config", {})
+    return Summary(
+        out=str(out), scenario=study.get("scenario", "?"), steps=int(study.get("steps", 0)),
+        episodes=int(cfg.get("eval", {}).get("episodes", 0)), rows=rows, missing=missing,
+    )
+
+
+# -- evaluate a saved run ----------------------------------------------------
+
+
+def evaluate_run(
+    run: str | os.PathLike, episodes: int | None = None, out: str | os.PathLike | None = None
+):
+    """Evaluate ``run``'s ``model.zip`` on its scenario and evaluation seeds (``drivefx evaluate``)."""
+    from stable_baselines3 import PPO
+
+    from drivefx_core.evaluation import eval_seeds, evaluate
+    from drivefx_core.extractor import loading_saved_model
+
+    run = Path(run).expanduser()
+    if not run.is_dir():
+        raise ConfigError(f"run {str(run)!r} is not a folder; pass a trial folder (it holds model.zip).")
+    if (run / STUDY_FILE).exists():
+        raise ConfigError(
+            f"{str(run)!r} is a study folder; pass one of its trial folders, e.g. {str(run)}/<extractor>/seed_0."
+        )
+    meta = read_json(run / "config.json")
+    if meta is None or "config" not in meta:
+        raise ConfigError(f"{str(run)!r} has no readable config.json; it is not a drivefx trial folder.")
+    model_path = run / "model.zip"
+    if not model_path.is_file():
+        raise ConfigError(
+            f"{str(run)!r} has no model.zip (training did not finish); rerun its train/compare "
+            "command to resume it."
+        )
+    _positive_int(episodes, "--episodes")
+    cfg = Config.from_dict(meta["config"])
+    n = episodes or cfg.eval.episodes
+    if out is not None:
+        out = Path(out).expanduser()
+        if out.is_dir():
+            raise ConfigError(f"--out {str(out)!r} is a folder; pass a .json file path.")
+        check_out_dir(out.parent if str(out.parent) else ".", what="folder of --out")
+    with loading_saved_model():
+        model = PPO.load(model_path, device="cpu")
+    ev = evaluate(
+        model, cfg.env.scenario, seeds=eval_seeds(n, cfg.eval.first_seed),
+        env_options=env_options(cfg.env.stack_size, cfg.env.config),
+        deterministic=cfg.eval.deterministic,
+    )
+    if out is not None:
+        atomic_write_json(out, {**ev.to_dict(), "run": str(run), "extractor": meta.get("extractor"),
+                                "seed": meta.get("seed")})
+    return ev
+
+
+__all__ = [
+    "PAPER_EXTRACTORS",
+    "Arm",
+    "Executor",
+    "LocalExecutor",
+    "StudyPlan",
+    "Summary",
+    "SummaryRow",
+    "compare",
+    "evaluate_run",
+    "mean_ci",
+    "plan_study",
+    "plan_train",
+    "run_study",
+    "summarize",
+    "train",
+]
