@@ -12,7 +12,7 @@ Importing drivefx_core also registers the driving scenarios as gymnasium ids.
 """
 
 from drivefx_core import scenarios  # noqa: F401  (registers gymnasium ids; light import)
-from drivefx_core.errors import DrivefxError
+from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.extractor import (
     DrivefxExtractor,
     build_extractor,
@@ -27,6 +27,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BuildContext",
+    "ConfigError",
     "DrivefxError",
     "DrivefxExtractor",
     "ExtractorSpec",

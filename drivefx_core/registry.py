@@ -77,6 +77,7 @@ class Registry:
         self._conflicts: dict[str, list[str]] = {}
         self._broken_names: dict[str, str] = {}  # extractor -> plugin whose hook raised
         self._plugins: dict[str, PluginInfo] = {}
+        self._resolved: dict[str, ExtractorSpec] = {}  # answers of resolve_extractor hooks
         self._lock = threading.RLock()
         if load_entry_points:
             self._load_entry_points()
@@ -187,6 +188,7 @@ class Registry:
             plugin = self.pm.get_plugin(name)
             if plugin is not None:
                 self.pm.unregister(plugin)
+            self._resolved = {k: v for k, v in self._resolved.items() if v.plugin != name}
             if info is None:
                 return
             for ext in info.extractors:
@@ -230,7 +232,7 @@ class Registry:
                 f"({plugin.distribution} {plugin.version}), which is broken: {plugin.error}. "
                 "Fix or reinstall that plugin."
             )
-        resolved = self.pm.hook.resolve_extractor(name=name)
+        resolved = self._resolve(name)
         if resolved is not None:
             return resolved
         hint = did_you_mean(name, self.names())
@@ -242,6 +244,22 @@ class Registry:
         raise UnknownExtractorError(
             f"unknown extractor {name!r}.{hint} Run `drivefx list-extractors` to see them all."
         )
+
+    def _resolve(self, name: str) -> ExtractorSpec | None:
+        """Ask the ``resolve_extractor`` hooks (last registered first, as pluggy does); cache the answer."""
+        with self._lock:
+            if name in self._resolved:
+                return self._resolved[name]
+            for impl in reversed(self.pm.hook.resolve_extractor.get_hookimpls()):
+                spec = impl.function(name=name)
+                if spec is None:
+                    continue
+                info = self._plugins.get(impl.plugin_name)
+                if info is not None and not spec.plugin:
+                    spec = spec.with_origin(info.name, info.distribution, info.version)
+                self._resolved[name] = spec
+                return spec
+            return None
 
     def list(self, pattern: str = "*") -> list[ExtractorSpec]:
         """Usable specs whose name matches the fnmatch ``pattern``, naturally sorted."""

@@ -13,13 +13,10 @@ from typing import Any
 import torch
 from torch import nn
 
-from drivefx_core import BuildContext, DrivefxError, ExtractorSpec, InputAdapterSpec, hookimpl
+from drivefx_core import BuildContext, ConfigError, ExtractorSpec, InputAdapterSpec, hookimpl
 
 IMPALA_CHANNELS = (16, 32, 32)
 
-
-class OptionError(DrivefxError, ValueError):
-    """An option value a classic factory cannot use."""
 
 
 def build_nature_cnn(ctx: BuildContext) -> nn.Sequential:
@@ -88,7 +85,7 @@ def build_impala_cnn(ctx: BuildContext, channels: Any = IMPALA_CHANNELS) -> Impa
     except TypeError:
         chans = ()
     if not chans or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in chans):
-        raise OptionError(
+        raise ConfigError(
             f"impala_cnn option channels={channels!r} must be a list of positive integers, "
             f"e.g. channels={list(IMPALA_CHANNELS)}."
         )

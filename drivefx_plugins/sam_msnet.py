@@ -25,7 +25,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from drivefx_core import BuildContext, DrivefxError, ExtractorSpec, InputAdapterSpec, hookimpl
+from drivefx_core import BuildContext, ConfigError, ExtractorSpec, InputAdapterSpec, hookimpl
 
 DEFAULTS: dict[str, Any] = {
     "widths": (8, 16, 32),
@@ -37,9 +37,6 @@ DEFAULTS: dict[str, Any] = {
 
 SAM_KERNEL = 7  # CBAM's spatial attention kernel
 
-
-class OptionError(DrivefxError, ValueError):
-    """An option value the sam_msnet factory cannot use."""
 
 
 class SpatialAttention(nn.Module):
@@ -56,6 +53,7 @@ class SpatialAttention(nn.Module):
         self.conv = nn.Conv2d(2, 1, kernel_size, padding=kernel_size // 2, bias=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # max() as CBAM's code (torch.max(x, 1)[0]); its backward is cheaper than amax()'s
         pooled = torch.cat([x.mean(dim=1, keepdim=True), x.max(dim=1, keepdim=True).values], dim=1)
         # Layout hint only: oneDNN runs this 2->1 channel conv ~5x faster (forward and
         # backward) in channels_last than in NCHW on CPU; the values are the same.
@@ -127,7 +125,7 @@ class SamMsNet(nn.Module):
         if grid is not None:
             h, w = grid
         if h < 1 or w < 1:
-            raise OptionError(
+            raise ConfigError(
                 f"sam_msnet: {len(widths)} blocks halve a {height}x{width} image to nothing; "
                 "use fewer widths or a larger observation."
             )
@@ -154,7 +152,7 @@ def _int_tuple(name: str, value: Any, *, allow_empty: bool = False) -> tuple[int
     else:
         ok = all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in out)
     if not ok or (not out and not allow_empty):
-        raise OptionError(
+        raise ConfigError(
             f"sam_msnet option {name}={value!r} must be a list of positive integers, e.g. "
             f"{name}={list(DEFAULTS[name])}."
         )
@@ -168,7 +166,7 @@ def _grid(value: Any) -> tuple[int, int] | None:
     if len(g) == 1:
         g = (g[0], g[0])
     if len(g) != 2:
-        raise OptionError(f"sam_msnet option grid={value!r} must be (h, w), an int or null.")
+        raise ConfigError(f"sam_msnet option grid={value!r} must be (h, w), an int or null.")
     return g  # type: ignore[return-value]
 
 
@@ -182,10 +180,10 @@ def build_sam_msnet(
 ) -> SamMsNet:
     """Build :class:`SamMsNet` for ``ctx``; ends in ReLU with ``ctx.features_dim`` outputs."""
     if not isinstance(use_sam, bool):
-        raise OptionError(f"sam_msnet option use_sam={use_sam!r} must be true or false.")
+        raise ConfigError(f"sam_msnet option use_sam={use_sam!r} must be true or false.")
     kernels = _int_tuple("branches", branches)
     if len(set(kernels)) != len(kernels):
-        raise OptionError(f"sam_msnet option branches={branches!r} repeats a kernel size.")
+        raise ConfigError(f"sam_msnet option branches={branches!r} repeats a kernel size.")
     return SamMsNet(
         ctx.in_channels,
         ctx.features_dim,

@@ -18,8 +18,6 @@ model is built or a non-curated ``timm/<model>`` name is resolved.
 
 from __future__ import annotations
 
-import functools
-import importlib.metadata
 from dataclasses import dataclass
 from typing import Any
 
@@ -128,7 +126,6 @@ def curated_spec(m: CuratedModel) -> ExtractorSpec:
     )
 
 
-@functools.lru_cache(maxsize=256)
 def resolved_spec(model: str) -> ExtractorSpec | None:
     """A spec for any model timm can create (``model`` may carry a ``.tag``), or ``None``."""
     import timm
@@ -159,15 +156,7 @@ def resolved_spec(model: str) -> ExtractorSpec | None:
         )
     except ValueError:  # a timm name drivefx cannot use as an extractor name
         return None
-    # the registry fills the origin of registered specs only; record ours for `describe`
-    return spec.with_origin("timm", *_distribution())
-
-
-def _distribution() -> tuple[str, str]:
-    try:
-        return "drivefx", importlib.metadata.version("drivefx")
-    except importlib.metadata.PackageNotFoundError:
-        return "drivefx", ""
+    return spec  # the registry records the origin (plugin, distribution) and caches it
 
 
 @hookimpl

@@ -163,3 +163,10 @@ def test_resolver_hook_answers_unregistered_names():
 def test_spec_rejects_bad_names():
     with pytest.raises(ValueError, match="not valid"):
         _spec("Has Spaces")
+
+
+def test_resolved_specs_record_their_plugin_and_are_cached():
+    reg = Registry()
+    spec = reg.get("timm/resnet14t")
+    assert (spec.plugin, spec.distribution) == ("timm", "drivefx")
+    assert reg.get("timm/resnet14t") is spec
