@@ -26,10 +26,11 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from drivefx_core.adapters import InputAdapter
-from drivefx_core.errors import ConfigError, ObservationSpaceError
+from drivefx_core.errors import ConfigError, ObservationSpaceError, did_you_mean
 from drivefx_core.norm import NORM_MODES, batchnorm_to_groupnorm, keep_batchnorm_in_eval
 from drivefx_core.registry import get_registry
 from drivefx_core.spec import BuildContext, ExtractorSpec
+from drivefx_core.speed import check_speed_options
 from drivefx_core.weights import load_pretrained, locate_weights
 
 MIN_IMAGE_SIZE = 64
@@ -40,7 +41,11 @@ DEFAULT_FEATURES_DIM = 256
 DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": [64, 64], "vf": [64, 64]}
 
 # Options handled by core for every extractor; the rest go to the spec's factory.
-CORE_OPTIONS = ("features_dim", "pretrained", "weights", "norm", "resize")
+# precision / channels_last / compile are the speed options (drivefx_core.speed).
+CORE_OPTIONS = (
+    "features_dim", "pretrained", "weights", "norm", "resize",
+    "precision", "channels_last", "compile",
+)
 
 _loading_saved_model = contextvars.ContextVar("drivefx_loading_saved_model", default=False)
 
@@ -95,14 +100,18 @@ def split_options(spec: ExtractorSpec, kwargs: Mapping[str, Any]) -> dict[str, A
     unknown = sorted(set(factory_opts) - set(spec.options))
     if unknown:
         accepted = ", ".join(list(CORE_OPTIONS) + sorted(spec.options)) or "none"
+        hint = did_you_mean(unknown[0], list(CORE_OPTIONS) + list(spec.options))
         raise ConfigError(
-            f"extractor {spec.name!r} has no option {unknown[0]!r}; accepted options: {accepted}."
+            f"extractor {spec.name!r} has no option {unknown[0]!r}.{hint} Accepted options: {accepted}."
         )
     norm = kwargs.get("norm", "freeze")
     if norm not in NORM_MODES:
         raise ConfigError(
             f"norm={norm!r} is not a BatchNorm mode; use one of {', '.join(NORM_MODES)}."
         )
+    check_speed_options(
+        kwargs.get("precision", "fp32"), kwargs.get("channels_last", False), kwargs.get("compile", False)
+    )
     fd = kwargs.get("features_dim", DEFAULT_FEATURES_DIM)
     if not isinstance(fd, int) or isinstance(fd, bool) or fd < 1:
         raise ConfigError(f"features_dim must be a positive integer, got {fd!r}.")
@@ -128,10 +137,18 @@ class DrivefxExtractor(BaseFeaturesExtractor):
     :param weights: explicit local weights file (safetensors or torch state dict); implies pretrained.
     :param norm: BatchNorm handling, ``freeze`` | ``train`` | ``group`` (see :mod:`drivefx_core.norm`).
     :param resize: resize frames to the backbone's native size first.
+    :param precision: ``fp32`` (default) | ``bf16`` (autocast in the extractor, fp32 output) |
+        ``auto`` (measured per backbone and machine, :func:`drivefx_core.speed.resolve_speed`).
+    :param channels_last: ``False`` (default) | ``True`` (NHWC weights and input) | ``auto``.
+    :param compile: run the forward through ``torch.compile`` (default ``False``).
     :param options: the backbone's own options (``drivefx describe NAME`` lists them).
 
     Pretrained parameters survive PPO's ``ortho_init``: SB3's re-initialisation
     is applied to the projection only, never to a pretrained backbone.
+
+    The speed options are resolved at the first forward (``auto`` needs the
+    device the input is on) and then readable as :attr:`speed_settings`. The
+    output is float32 whatever the precision, so SB3's heads run in fp32.
     """
 
     def __init__(
@@ -143,13 +160,17 @@ class DrivefxExtractor(BaseFeaturesExtractor):
         weights: str | os.PathLike | None = None,
         norm: str = "freeze",
         resize: bool = False,
+        precision: str = "fp32",
+        channels_last: bool | str = False,
+        compile: bool = False,
         **options: Any,
     ) -> None:
         spec = get_registry().get(extractor)
         c, h, w = check_image_space(observation_space, f"extractor {spec.name!r}")
         factory_opts = split_options(
             spec,
-            dict(options, features_dim=features_dim, norm=norm, pretrained=pretrained, weights=weights),
+            dict(options, features_dim=features_dim, norm=norm, pretrained=pretrained, weights=weights,
+                 precision=precision, channels_last=channels_last, compile=compile),
         )
         super().__init__(observation_space, features_dim)
         self.spec_name = spec.name
@@ -184,9 +205,76 @@ class DrivefxExtractor(BaseFeaturesExtractor):
         else:
             self.projection = nn.Sequential(nn.Linear(n_flat, features_dim), nn.ReLU())
         self.train(self.training)
+        # speed options: resolved at the first forward (see _resolve_speed)
+        self.obs_shape = (c, h, w)
+        self.speed_request = {"precision": precision, "channels_last": channels_last, "compile": compile}
+        self._speed_build_kwargs = dict(options, features_dim=features_dim, norm=norm, resize=resize)
+        self._speed_settings: dict[str, Any] | None = None
+        self._fast = precision != "fp32" or channels_last is not False or compile
+        self._channels_last_applied = False
+        self._compiled = None
+
+    def _features(self, observations: torch.Tensor) -> torch.Tensor:
+        return self.projection(self.flatten(self.backbone(self.adapter(observations))))
+
+    def _features_bf16(self, observations: torch.Tensor) -> torch.Tensor:
+        with torch.autocast(observations.device.type, dtype=torch.bfloat16):
+            out = self._features(observations)
+        return out.float()
+
+    @property
+    def speed_settings(self) -> dict[str, Any] | None:
+        """The resolved speed settings (:func:`drivefx_core.speed.resolve_speed`'s dict).
+
+        ``None`` while an ``auto`` option waits for the first forward (it is
+        measured on the input's device); call :meth:`resolve_speed` to force it.
+        """
+        if self._speed_settings is None and "auto" not in (
+            self.speed_request["precision"], self.speed_request["channels_last"]
+        ):
+            return self.resolve_speed()
+        return self._speed_settings
+
+    def resolve_speed(self, device: Any = None) -> dict[str, Any]:
+        """Resolve the speed options for ``device`` (default: where the parameters are)."""
+        from drivefx_core.speed import resolve_speed
+
+        if device is None:
+            device = next(self.parameters()).device
+        self._speed_settings = resolve_speed(
+            self.spec_name, self.obs_shape, device=device,
+            extractor_kwargs=self._speed_build_kwargs, **self.speed_request,
+        )
+        self._compiled = None
+        return self._speed_settings
+
+    def _speed_forward(self, observations: torch.Tensor) -> torch.Tensor:
+        s = self._speed_settings
+        if s is None or s["device"] != observations.device.type:
+            s = self.resolve_speed(observations.device)
+        if s["channels_last"]:
+            if not self._channels_last_applied:
+                # after SB3's ortho_init (nn.init.orthogonal_ needs contiguous weights)
+                self.backbone.to(memory_format=torch.channels_last)
+                self._channels_last_applied = True
+            if observations.dim() == 4:
+                observations = observations.contiguous(memory_format=torch.channels_last)
+        fn = self._features_bf16 if s["precision"] == "bf16" else self._features
+        if s["compile"]:
+            if self._compiled is None:
+                self._compiled = torch.compile(fn)
+            fn = self._compiled
+        return fn(observations)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        return self.projection(self.flatten(self.backbone(self.adapter(observations))))
+        if self._fast:
+            return self._speed_forward(observations)
+        return self._features(observations)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_compiled"] = None  # a compiled function does not pickle or deepcopy
+        return state
 
     def train(self, mode: bool = True) -> DrivefxExtractor:
         super().train(mode)
@@ -195,6 +283,10 @@ class DrivefxExtractor(BaseFeaturesExtractor):
         return self
 
     def apply(self, fn):  # noqa: ANN001 - nn.Module signature
+        if getattr(self, "_channels_last_applied", False):
+            # init functions (orthogonal_) need contiguous weights; the next forward converts back
+            self.backbone.to(memory_format=torch.contiguous_format)
+            self._channels_last_applied = False
         if self.pretrained and _is_sb3_reinit(fn):
             # SB3's ortho_init would overwrite the pretrained backbone: re-init the rest only.
             self.projection.apply(fn)

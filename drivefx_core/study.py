@@ -343,6 +343,13 @@ def _check_existing_study(plan: StudyPlan) -> None:
     out = plan.out
     if out.exists() and not out.is_dir():
         raise ConfigError(f"output folder {str(out)!r} is a file, not a folder; pass a folder path with --out.")
+    lock = read_json(out / LOCK_FILE)
+    if lock and lock.get("pid") != os.getpid() and pid_alive(int(lock.get("pid", 0))) \
+            and lock.get("host") == _host():
+        raise ConfigError(
+            f"study {str(out)!r} is being run by another drivefx process (pid {lock['pid']}); "
+            "wait for it or stop it first."
+        )
     old = read_json(out / STUDY_FILE)
     if old is None:
         if (out / STUDY_FILE).exists():
@@ -350,6 +357,11 @@ def _check_existing_study(plan: StudyPlan) -> None:
         if (out / "config.json").exists():
             raise ConfigError(
                 f"{str(out)!r} is a trial folder (drivefx train); give the study its own --out folder."
+            )
+        if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
+            raise ConfigError(
+                f"output folder {str(out)!r} is not empty and holds no drivefx study (study.json); "
+                "use a new or empty --out folder."
             )
     elif old.get("settings_fingerprint") != fingerprint(plan.settings):
         diffs = diff_keys(old.get("settings", {}), plan.settings)
@@ -360,13 +372,6 @@ def _check_existing_study(plan: StudyPlan) -> None:
         )
     for spec in plan.specs:
         check_trial_folder(spec)
-    lock = read_json(out / LOCK_FILE)
-    if lock and lock.get("pid") != os.getpid() and pid_alive(int(lock.get("pid", 0))) \
-            and lock.get("host") == _host():
-        raise ConfigError(
-            f"study {str(out)!r} is being run by another drivefx process (pid {lock['pid']}); "
-            "wait for it or stop it first."
-        )
 
 
 def _host() -> str:
@@ -475,7 +480,7 @@ def compare(
     plan = plan_study(
         extractors, steps=steps, seeds=seeds, scenario=scenario, out=out, config=config,
         sets=sets, overrides=overrides, pretrained=pretrained,
-        command=command if command is not None else ["python-api:compare"], progress=progress,
+        command=command, progress=progress,
     )
     return run_study(plan, executor, on_result)
 
@@ -520,7 +525,6 @@ def plan_train(
 
 def train(extractor: str, **kwargs: Any) -> TrialResult:
     """Train and evaluate one trial (``plan_train`` arguments); resumes an unfinished folder."""
-    kwargs.setdefault("command", ["python-api:train"])
     return run_trial(plan_train(extractor, **kwargs))
 
 

@@ -206,9 +206,10 @@ def check_trial_folder(spec: TrialSpec) -> None:
         )
     old = read_json(out / CONFIG_FILE)
     if old is None:
-        if (out / MODEL_FILE).exists() or (out / STATUS_FILE).exists():
+        if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
             raise ConfigError(
-                f"{str(out)!r} holds trial files but no readable config.json; use another --out folder."
+                f"{str(out)!r} is not empty and holds no drivefx trial (no readable config.json); "
+                "use a new or empty --out folder."
             )
         return
     if old.get("fingerprint") != spec.fingerprint:
@@ -467,7 +468,7 @@ class _TrialRun:
 
         spec, cfg = self.spec, self.cfg
         env_seed = train_env_seed(spec.seed)
-        for steps, path in checkpoints(self.out):
+        for _steps, path in checkpoints(self.out):
             try:
                 with loading_saved_model():
                     model = PPO.load(path, env=vec_env, device=cfg.ppo.device)

@@ -46,8 +46,10 @@ def test_any_stack_and_size_from_64(shape):
 
 
 def test_unknown_option_lists_accepted_ones():
-    with pytest.raises(ConfigError, match="no option 'depth'.*accepted options: features_dim"):
+    with pytest.raises(ConfigError, match="no option 'depth'.*Accepted options: features_dim"):
         policy_kwargs("nature_cnn", depth=3)
+    with pytest.raises(ConfigError, match="Did you mean: widths"):
+        policy_kwargs("sam_msnet", width=(4, 8, 8))
 
 
 def test_bad_norm_mode_and_features_dim():

@@ -73,11 +73,11 @@ def _result_line(res) -> str:
 
 @click.command("train")
 @click.argument("extractor")
-@click.option("--scenario", help="Scenario name (drivefx scenarios); default: env.scenario = paper.")
-@click.option("--steps", help="Training steps (train.steps).")
-@click.option("--seed", help="Trial seed in [0, 999] (default 0).")
-@click.option("--out", help="Trial folder (default runs/<extractor>_seed<K>).")
-@click.option("--config", "config_file", help="TOML or YAML config file.")
+@click.option("--scenario", metavar="NAME", help="Scenario name (drivefx scenarios); default: env.scenario = paper.")
+@click.option("--steps", metavar="N", help="Training steps (train.steps).")
+@click.option("--seed", metavar="K", help="Trial seed in [0, 999] (default 0).")
+@click.option("--out", metavar="DIR", help="Trial folder (default runs/<extractor>_seed<K>).")
+@click.option("--config", "config_file", metavar="FILE", help="TOML or YAML config file.")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=_SET_HELP)
 @click.option("--progress/--no-progress", default=True, help="Rich progress bar (on a terminal).")
 def train_command(extractor, scenario, steps, seed, out, config_file, sets, progress):
@@ -107,13 +107,13 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 
 @click.command("compare")
 @click.argument("extractors", nargs=-1)
-@click.option("--steps", help="Training steps per trial (train.steps).")
-@click.option("--seeds", help="Seeds per extractor: 0..K-1 (study.seeds).")
-@click.option("--scenario", help="Scenario name (env.scenario, default paper).")
-@click.option("--out", help="Study folder (default studies/<scenario>_<steps>).")
+@click.option("--steps", metavar="N", help="Training steps per trial (train.steps).")
+@click.option("--seeds", metavar="K", help="Seeds per extractor: 0..K-1 (study.seeds).")
+@click.option("--scenario", metavar="NAME", help="Scenario name (env.scenario, default paper).")
+@click.option("--out", metavar="DIR", help="Study folder (default studies/<scenario>_<steps>).")
 @click.option("--pretrained", is_flag=True, default=None,
               help="Pretrained variants where weights exist (paper Fig. 7); sam_msnet has none.")
-@click.option("--config", "config_file", help="TOML or YAML config file (e.g. configs/paper.toml).")
+@click.option("--config", "config_file", metavar="FILE", help="TOML or YAML config file (e.g. configs/paper.toml).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=_SET_HELP)
 @click.option("--progress/--no-progress", default=True, help="Rich progress bar (on a terminal).")
 def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_file, sets, progress):
@@ -149,8 +149,8 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
 
 @click.command("evaluate")
 @click.argument("run")
-@click.option("--episodes", help="Episodes (default: the trial's eval.episodes).")
-@click.option("--out", help="Write the evaluation JSON here.")
+@click.option("--episodes", metavar="N", help="Episodes (default: the trial's eval.episodes).")
+@click.option("--out", metavar="FILE", help="Write the evaluation JSON here.")
 def evaluate_command(run, episodes, out):
     """Evaluate the model.zip of trial folder RUN on its fixed evaluation seeds."""
     from rich.table import Table

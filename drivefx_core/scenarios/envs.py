@@ -48,6 +48,11 @@ from highway_env.envs.roundabout_env import RoundaboutEnv  # noqa: E402
 from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle  # noqa: E402
 
+from drivefx_core.scenarios.fast_render import (  # noqa: E402
+    FAST_RENDER_KEY,
+    install_fast_rendering,
+)
+
 #: The paper's reward constants, used for ``info["paper_reward"]`` in every
 #: scenario (the ``paper`` scenario reads them from its config instead).
 PAPER_REWARD = {
@@ -60,7 +65,7 @@ PAPER_REWARD = {
 
 #: Config keys drivefx adds on top of highway-env's.
 DRIVEFX_CONFIG_KEYS = frozenset(
-    {"duration", "terminate_off_road", "off_road_reward", "opponents_range"}
+    {"duration", "terminate_off_road", "off_road_reward", "opponents_range", FAST_RENDER_KEY}
 )
 
 OBSERVATION_KEYS = frozenset(
@@ -178,6 +183,8 @@ class DrivefxEnvMixin:
     # ----------------------------------------------------------------- spaces
     def define_spaces(self) -> None:
         super().define_spaces()  # type: ignore[misc]
+        if self.config.get(FAST_RENDER_KEY, False):  # a new viewer comes with every call
+            install_fast_rendering(self)
         w, h = self.observation_type.observation_shape
         self.observation_space = spaces.Box(
             low=0, high=255, shape=(self.observation_type.shape[0], h, w), dtype=np.uint8

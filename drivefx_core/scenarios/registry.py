@@ -29,6 +29,10 @@ OBSERVATION_SHAPE = (150, 150)
 #: Pixels per metre: 150 px show 60 m x 60 m, vehicles are 12 x 5 px.
 OBSERVATION_SCALING = 2.5
 
+#: Draw observations with drivefx_core.scenarios.fast_render (bit-identical to stock
+#: highway-env drawing, ~2x the env steps/s); config key ``fast_render``.
+FAST_RENDER = True
+
 SIMULATION_FREQUENCY = 15  # Hz, highway-env's default
 POLICY_FREQUENCY = 5  # decisions per second, racetrack's default: one step = 0.2 s
 
@@ -175,6 +179,7 @@ _SCENARIOS: dict[str, Scenario] = {
                 "action_reward": -0.3,
                 "opponents_range": [1, 5],
                 "terminate_off_road": True,
+                "fast_render": FAST_RENDER,
             },
         ),
         Scenario(
@@ -196,6 +201,7 @@ _SCENARIOS: dict[str, Scenario] = {
                 "policy_frequency": POLICY_FREQUENCY,
                 "duration": 30,
                 "terminate_off_road": True,
+                "fast_render": FAST_RENDER,
             },
         ),
         Scenario(
@@ -217,6 +223,7 @@ _SCENARIOS: dict[str, Scenario] = {
                 "policy_frequency": POLICY_FREQUENCY,
                 "duration": 20,
                 "terminate_off_road": True,
+                "fast_render": FAST_RENDER,
             },
         ),
         Scenario(
@@ -244,6 +251,7 @@ _SCENARIOS: dict[str, Scenario] = {
                 "policy_frequency": POLICY_FREQUENCY,
                 "duration": 11,
                 "terminate_off_road": True,
+                "fast_render": FAST_RENDER,
             },
         ),
         Scenario(
@@ -271,6 +279,7 @@ _SCENARIOS: dict[str, Scenario] = {
                 "policy_frequency": POLICY_FREQUENCY,
                 "duration": 13,
                 "terminate_off_road": True,
+                "fast_render": FAST_RENDER,
             },
         ),
     ]

@@ -1,0 +1,543 @@
+"""Measured cost of extractors and scenarios: the engine of ``drivefx bench``.
+
+Everything here measures; nothing is estimated. Timings use
+``time.perf_counter`` around the work, with ``torch.cuda.synchronize`` before
+and after on CUDA, warm-up calls first, and the median of the repetitions.
+Competing candidates are timed round-robin (:func:`drivefx_core.speed.interleaved`)
+so a noisy neighbour slows them alike: compare ratios from one run, never
+absolute numbers across runs.
+
+What each number is:
+
+* ``params``: parameters of the whole extractor (adapter, backbone, projection).
+* ``flops``: FLOPs of one fp32 forward on one observation (torch's flop counter,
+  a multiply-add is 2).
+* ``latency_ms``: median wall time of a batch-1 forward under ``torch.no_grad``
+  in eval mode (what a rollout step costs the policy with one env).
+* ``train_obs_per_s``: observations per second of a training step at batch 64
+  (PPO's minibatch): extractor forward, a linear head, backward, Adam step.
+* ``memory``: on CPU, the peak resident set size of a fresh subprocess that
+  builds the extractor and runs two training steps, minus its RSS right after
+  the imports (parameters, gradients, Adam state, activations and the
+  allocator's caches). On Linux the peak is ``VmHWM`` reset after the imports
+  (``/proc/self/clear_refs``): ``ru_maxrss`` of a fork+exec'd child starts at
+  the *parent's* RSS, so its delta reads 0 for small models. Elsewhere the
+  ``ru_maxrss`` delta. On CUDA: ``torch.cuda.max_memory_allocated`` of the
+  training steps (tensors only, no CUDA context).
+* ``env``: vectorised env steps per second (all envs together) with random
+  steering, resets included, ``DummyVecEnv`` for 1 env and ``SubprocVecEnv``
+  for more; worker start-up is not timed.
+* ``ppo``: end-to-end ``PPO.learn`` steps per second (rollouts + updates, SB3's
+  batch 64 and 10 epochs, a short ``n_steps``); the first iteration is a warm-up
+  and is not timed. The split into rollout and update time is reported too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from drivefx_core.errors import UnknownExtractorError
+from drivefx_core.speed import (
+    SPEED_DEFAULTS,
+    interleaved,
+    resolve_device,
+    speed_kwargs,
+    synchronize,
+    time_call,
+    train_step_fn,
+)
+
+#: What ``drivefx bench`` measures without names: the paper's four and NatureCNN.
+DEFAULT_EXTRACTORS: tuple[str, ...] = (
+    "sam_msnet", "nature_cnn", "resnet18", "squeezenet1_1", "mobilenet_v3_small",
+)
+TRAIN_BATCH = 64  # PPO's default minibatch
+
+
+# -- names and shapes --------------------------------------------------------------------
+
+
+def resolve_names(names: Sequence[str] = ()) -> list[str]:
+    """Registered names for ``names`` (fnmatch patterns allowed); all checked up front.
+
+    An unknown plain name raises the registry's one-line error; a pattern that
+    matches nothing raises :class:`UnknownExtractorError` too.
+    """
+    from drivefx_core.registry import get_registry
+
+    reg = get_registry()
+    if not names:
+        names = DEFAULT_EXTRACTORS
+    out: list[str] = []
+    for n in names:
+        if any(ch in n for ch in "*?["):
+            found = [s.name for s in reg.list(n)]
+            if not found:
+                raise UnknownExtractorError(
+                    f"no extractor matches {n!r}; run `drivefx list-extractors` to see them all."
+                )
+        else:
+            found = [reg.get(n).name]
+        out += [f for f in found if f not in out]
+    return out
+
+
+def scenario_obs_shape(scenario: str = "paper", stack_size: int | None = None) -> tuple[int, int, int]:
+    """``(stack, H, W)`` of a scenario's observation (without making the env)."""
+    from drivefx_core.scenarios import get_scenario
+
+    obs = get_scenario(scenario).env_config()["observation"]
+    w, h = obs["observation_shape"]
+    return (int(stack_size or obs.get("stack_size", 1) or 1), int(h), int(w))
+
+
+def image_space(obs_shape: Sequence[int]) -> gym.spaces.Box:
+    return gym.spaces.Box(0, 255, tuple(int(s) for s in obs_shape), np.uint8)
+
+
+def median(xs: Sequence[float]) -> float:
+    return float(statistics.median(xs)) if xs else float("nan")
+
+
+# -- extractor measurements ----------------------------------------------------------------
+
+
+def latency_fn(module, obs_shape: Sequence[int], device: Any) -> Callable[[], Any]:
+    """A closure doing one batch-1 forward under ``no_grad`` in eval mode."""
+    import torch
+
+    dev = resolve_device(device)
+    module.to(dev)
+    x = torch.rand((1, *obs_shape)).to(dev)
+
+    def fwd() -> Any:
+        was = module.training
+        module.eval()
+        with torch.no_grad():
+            out = module(x)
+        module.train(was)
+        return out
+
+    return fwd
+
+
+def measure_memory(
+    extractor: str,
+    obs_shape: Sequence[int],
+    device: Any = "cpu",
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    batch_size: int = TRAIN_BATCH,
+    steps: int = 2,
+    timeout: float = 600,
+) -> dict[str, Any]:
+    """Peak memory of training steps (see the module doc for what is measured)."""
+    dev = resolve_device(device)
+    args = {
+        "extractor": extractor, "obs_shape": list(obs_shape), "device": str(dev),
+        "extractor_kwargs": dict(extractor_kwargs or {}), "batch_size": batch_size, "steps": steps,
+    }
+    if dev.type == "cuda":
+        return _memory_worker(args)
+    env = dict(os.environ)
+    env.setdefault("SDL_VIDEODRIVER", "offscreen")
+    proc = subprocess.run(
+        [sys.executable, "-m", "drivefx_core.bench", "memory-worker", json.dumps(args)],
+        capture_output=True, text=True, timeout=timeout, env=env,
+    )
+    for line in reversed(proc.stdout.strip().splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)
+    err = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+    return {"error": f"memory worker failed (exit {proc.returncode}): {err}"}
+
+
+def _proc_status_mb(field: str) -> float | None:
+    """``VmRSS``/``VmHWM`` of this process from ``/proc/self/status`` in MiB (None elsewhere)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset this process's peak RSS (Linux >= 4.0: ``5 > /proc/self/clear_refs``)."""
+    try:
+        with open("/proc/self/clear_refs", "w", encoding="ascii") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _maxrss_mb() -> float:
+    # Linux reports kilobytes (macOS bytes)
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 1024 / 1024 if sys.platform == "darwin" else r / 1024
+
+
+def _memory_worker(args: Mapping[str, Any]) -> dict[str, Any]:
+    import torch
+
+    from drivefx_core.extractor import build_extractor
+    from drivefx_core.registry import get_registry
+
+    get_registry().get(args["extractor"])  # plugin imports are not the model's memory
+    dev = resolve_device(args["device"])
+    obs_shape = tuple(args["obs_shape"])
+    out: dict[str, Any] = {"device": dev.type, "batch_size": int(args["batch_size"])}
+    if dev.type == "cuda":
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(dev)
+        base = torch.cuda.memory_allocated(dev)
+    # ru_maxrss of a fork+exec'd child starts at the parent's RSS (the kernel carries the
+    # high-water mark over exec), so on Linux the peak is VmHWM, reset after the imports.
+    hwm = _reset_peak_rss() and _proc_status_mb("VmHWM") is not None
+    rss0 = _proc_status_mb("VmRSS") if hwm else _maxrss_mb()
+    ext = build_extractor(args["extractor"], image_space(obs_shape), **args["extractor_kwargs"])
+    step = train_step_fn(ext, dev, int(args["batch_size"]), obs_shape)
+    for _ in range(int(args["steps"])):
+        step()
+    synchronize(dev)
+    peak = _proc_status_mb("VmHWM") if hwm else _maxrss_mb()
+    if dev.type == "cuda":
+        gpu = torch.cuda.max_memory_allocated(dev) - base
+        out.update(kind="cuda max_memory_allocated", train_peak_mb=round(gpu / 2**20, 1))
+    else:
+        out.update(
+            kind="VmHWM after reset" if hwm else "ru_maxrss delta",
+            after_imports_mb=round(rss0, 1),
+            peak_rss_mb=round(peak, 1),
+            train_peak_mb=round(peak - rss0, 1),
+        )
+    return out
+
+
+def bench_extractor(
+    extractor: str,
+    obs_shape: Sequence[int] = (1, 150, 150),
+    *,
+    device: Any = "auto",
+    repeats: int = 5,
+    batch_size: int = TRAIN_BATCH,
+    speed: Mapping[str, Any] | None = None,
+    memory: bool = True,
+    extractor_kwargs: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Parameters, FLOPs, batch-1 latency, training throughput and peak memory of one extractor.
+
+    ``speed``: the resolved speed settings (:func:`~drivefx_core.speed.resolve_speed`),
+    default fp32 / NCHW / eager.
+    """
+    from drivefx_core.extractor import build_extractor
+    from drivefx_core.introspect import count_parameters, flops_per_observation
+
+    dev = resolve_device(device)
+    kw = dict(extractor_kwargs or {})
+    skw = speed_kwargs(speed) if speed else dict(SPEED_DEFAULTS)
+    space = image_space(obs_shape)
+    plain = build_extractor(extractor, space, **kw)
+    total, trainable = count_parameters(plain)
+    flops = flops_per_observation(plain, tuple(obs_shape))
+    del plain
+    ext = build_extractor(extractor, space, **kw, **skw)
+    fwd = latency_fn(ext, obs_shape, dev)
+    for _ in range(3):
+        fwd()
+    lat = [time_call(fwd, dev) for _ in range(max(5, 4 * repeats))]
+    train_ext = build_extractor(extractor, space, **kw, **skw)
+    step = train_step_fn(train_ext, dev, batch_size, obs_shape)
+    train = interleaved({"train": step}, repeats, dev, warmup=1)["train"]
+    row: dict[str, Any] = {
+        "extractor": extractor,
+        "obs_shape": list(obs_shape),
+        "device": dev.type,
+        "speed": speed_kwargs(speed) if speed else dict(SPEED_DEFAULTS),
+        "speed_label": (speed or {}).get("label", "fp32"),
+        "params": total,
+        "trainable_params": trainable,
+        "flops": flops,
+        "latency_ms": round(1e3 * median(lat), 3),
+        "latency_ms_all": [round(1e3 * t, 3) for t in lat],
+        "train_batch": batch_size,
+        "train_obs_per_s": round(batch_size / median(train), 2),
+        "train_seconds_all": [round(t, 4) for t in train],
+    }
+    if memory:
+        row["memory"] = measure_memory(extractor, obs_shape, dev, {**kw, **skw}, batch_size)
+    return row
+
+
+# -- environment throughput --------------------------------------------------------------
+
+
+def _stock_env(env_id: str, config: Mapping[str, Any], seed: int):
+    """A stock highway-env env (module level: SubprocVecEnv workers pickle it by reference)."""
+    from drivefx_core.scenarios.rendering import ensure_headless_video_driver
+
+    ensure_headless_video_driver()
+    import gymnasium as gym
+    import highway_env  # noqa: F401  (registers the ids)
+    from stable_baselines3.common.monitor import Monitor
+
+    env = gym.make(env_id, config=dict(config))
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    return Monitor(env)
+
+
+def stock_config(scenario: str = "paper") -> tuple[str, dict[str, Any]]:
+    """``(stock env id, config)``: the scenario's highway-env config minus drivefx's own keys."""
+    from drivefx_core.scenarios import get_scenario
+
+    sc = get_scenario(scenario)
+    cfg = sc.env_config()
+    for k in ("off_road_reward", "opponents_range"):  # drivefx-only keys (envs.DRIVEFX_CONFIG_KEYS)
+        cfg.pop(k, None)
+    cfg["observation"]["observation_shape"] = tuple(cfg["observation"]["observation_shape"])
+    return sc.base_env, cfg
+
+
+def make_bench_vec_env(scenario: str = "paper", n_envs: int = 1, seed: int = 0, *, stock: bool = False,
+                       config: Mapping[str, Any] | None = None, stack_size: int | None = None):
+    """The scenario's VecEnv (drivefx), or the stock highway-env base env with the same config."""
+    if not stock:
+        from drivefx_core.scenarios import make_vec_env
+
+        opts: dict[str, Any] = {}
+        if config:
+            opts["config"] = dict(config)
+        if stack_size:
+            opts["stack_size"] = stack_size
+        return make_vec_env(scenario, n_envs, seed=seed, **opts)
+    import functools
+
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    env_id, cfg = stock_config(scenario)
+    cfg.update(dict(config or {}))
+    if stack_size:
+        cfg["observation"]["stack_size"] = stack_size
+    fns = [functools.partial(_stock_env, env_id, cfg, seed + i) for i in range(n_envs)]
+    return DummyVecEnv(fns) if n_envs == 1 else SubprocVecEnv(fns)
+
+
+def env_step_fn(venv, steps: int, seed: int = 0) -> Callable[[], int]:
+    """A closure stepping ``venv`` ``steps`` times with random steering; returns env steps done."""
+    rng = np.random.default_rng(seed)
+    space = venv.action_space
+    n = venv.num_envs
+
+    def run() -> int:
+        for _ in range(steps):
+            a = rng.uniform(space.low, space.high, size=(n, *space.shape)).astype(space.dtype)
+            venv.step(a)
+        return steps * n
+
+    return run
+
+
+def env_throughput(
+    scenario: str = "paper",
+    n_envs: int = 1,
+    steps: int = 200,
+    *,
+    seed: int = 0,
+    repeats: int = 1,
+    stock: bool = False,
+    config: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Env steps per second (all envs together) of ``n_envs`` copies of the scenario."""
+    venv = make_bench_vec_env(scenario, n_envs, seed, stock=stock, config=config)
+    try:
+        venv.reset()
+        run = env_step_fn(venv, steps, seed)
+        env_step_fn(venv, max(2, steps // 10), seed + 1)()  # warm-up
+        times = [time_call(run, "cpu") for _ in range(max(1, repeats))]
+    finally:
+        venv.close()
+    t = median(times)
+    return {
+        "scenario": scenario,
+        "stock": stock,
+        "n_envs": n_envs,
+        "vec_env": "DummyVecEnv" if n_envs == 1 else "SubprocVecEnv",
+        "steps": steps * n_envs,
+        "seconds_all": [round(x, 3) for x in times],
+        "steps_per_s": round(steps * n_envs / t, 2),
+    }
+
+
+# -- PPO ----------------------------------------------------------------------------------
+
+
+def _ppo_timer():
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class RolloutTimer(BaseCallback):
+        """Timestamps of every rollout's start and end (the update follows each end)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.starts: list[float] = []
+            self.ends: list[float] = []
+
+        def _on_rollout_start(self) -> None:
+            self.starts.append(time.perf_counter())
+
+        def _on_rollout_end(self) -> None:
+            self.ends.append(time.perf_counter())
+
+        def _on_step(self) -> bool:
+            return True
+
+    return RolloutTimer()
+
+
+def ppo_throughput(
+    extractor: str,
+    scenario: str = "paper",
+    *,
+    n_envs: int = 1,
+    rollout: int = 128,
+    iterations: int = 1,
+    n_epochs: int = 10,
+    batch_size: int = TRAIN_BATCH,
+    device: Any = "auto",
+    speed: Mapping[str, Any] | None = None,
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    env_config: Mapping[str, Any] | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """End-to-end ``PPO.learn`` steps per second; one warm-up iteration, then ``iterations`` timed.
+
+    ``rollout`` is the steps of one rollout over all envs (``n_steps = rollout // n_envs``);
+    SB3's other defaults stay (batch 64, 10 epochs), so the rollout/update balance
+    per step is that of a full-size run.
+    """
+    from stable_baselines3 import PPO
+
+    from drivefx_core.extractor import policy_kwargs
+
+    dev = resolve_device(device)
+    n_steps = max(2, rollout // n_envs)
+    skw = speed_kwargs(speed) if speed else {}
+    venv = make_bench_vec_env(scenario, n_envs, seed, config=env_config)
+    try:
+        model = PPO(
+            "CnnPolicy", venv, n_steps=n_steps, batch_size=min(batch_size, n_steps * n_envs),
+            n_epochs=n_epochs, device=dev, seed=seed, verbose=0,
+            policy_kwargs=policy_kwargs(extractor, **dict(extractor_kwargs or {}), **skw),
+        )
+        timer = _ppo_timer()
+        per_iter = n_steps * n_envs
+        model.learn(total_timesteps=per_iter * (iterations + 1), callback=timer)
+        synchronize(dev)
+        t_end = time.perf_counter()
+    finally:
+        venv.close()
+    starts, ends = timer.starts, timer.ends
+    timed = t_end - starts[1]
+    rollout_s = sum(e - s for s, e in zip(starts[1:], ends[1:], strict=False))
+    return {
+        "extractor": extractor,
+        "scenario": scenario,
+        "n_envs": n_envs,
+        "vec_env": "DummyVecEnv" if n_envs == 1 else "SubprocVecEnv",
+        "n_steps": n_steps,
+        "n_epochs": n_epochs,
+        "timed_steps": per_iter * iterations,
+        "seconds": round(timed, 3),
+        "rollout_seconds": round(rollout_s, 3),
+        "update_seconds": round(timed - rollout_s, 3),
+        "steps_per_s": round(per_iter * iterations / timed, 3),
+        "speed": skw or dict(SPEED_DEFAULTS),
+        "device": dev.type,
+    }
+
+
+class ImageSpaceEnv(gym.Env):
+    """Stand-in env with a scenario's spaces (uint8 image, 1-D steering), to construct PPO."""
+
+    def __init__(self, obs_shape: Sequence[int] = (1, 150, 150)) -> None:
+        self.observation_space = image_space(obs_shape)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        return np.zeros(self.observation_space.shape, np.uint8), {}
+
+    def step(self, action):
+        return np.zeros(self.observation_space.shape, np.uint8), 0.0, True, False, {}
+
+
+def ppo_update_fn(
+    obs_shape: Sequence[int],
+    policy_kwargs: Mapping[str, Any],
+    *,
+    samples: int = 256,
+    batch_size: int = TRAIN_BATCH,
+    device: Any = "auto",
+    seed: int = 0,
+) -> tuple[Callable[[], None], Any]:
+    """``(fn, model)``: ``fn()`` runs SB3's real ``PPO.train()`` for one epoch over ``samples``.
+
+    The rollout buffer is filled once with random images and actions, so only the
+    update is timed: minibatch sampling, ``evaluate_actions``, the losses,
+    backward, gradient clipping and the Adam step, exactly as in ``learn``.
+    """
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    dev = resolve_device(device)
+    venv = DummyVecEnv([lambda: ImageSpaceEnv(obs_shape)])
+    model = PPO("CnnPolicy", venv, n_steps=samples, batch_size=batch_size, n_epochs=1, device=dev,
+                seed=seed, verbose=0, policy_kwargs=dict(policy_kwargs))
+    model.set_logger(configure(None, []))
+    buf = model.rollout_buffer
+    buf.reset()
+    rng = np.random.default_rng(seed)
+    buf.observations[:] = rng.integers(0, 256, size=buf.observations.shape, dtype=np.uint8)
+    buf.actions[:] = rng.uniform(-1, 1, size=buf.actions.shape).astype(np.float32)
+    buf.rewards[:] = rng.normal(size=buf.rewards.shape).astype(np.float32)
+    buf.values[:] = rng.normal(size=buf.values.shape).astype(np.float32)
+    buf.log_probs[:] = rng.normal(-1.0, 0.1, size=buf.log_probs.shape).astype(np.float32)
+    buf.episode_starts[:] = 0.0
+    buf.pos, buf.full = buf.buffer_size, True
+    buf.compute_returns_and_advantage(last_values=torch.zeros(1, device=dev), dones=np.zeros(1))
+
+    def fn() -> None:
+        model.train()
+
+    return fn, model
+
+
+# -- the memory worker entry point ---------------------------------------------------------
+
+
+def _main(argv: Sequence[str]) -> int:
+    if len(argv) == 2 and argv[0] == "memory-worker":
+        print(json.dumps(_memory_worker(json.loads(argv[1]))), flush=True)
+        return 0
+    print("usage: python -m drivefx_core.bench memory-worker JSON", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(_main(sys.argv[1:]))

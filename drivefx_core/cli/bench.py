@@ -1,0 +1,189 @@
+"""``drivefx bench``: measured cost of extractors, scenario envs and end-to-end PPO."""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import click
+from rich.console import Console
+from rich.table import Table
+
+from drivefx_core.errors import ConfigError
+from drivefx_core.introspect import human
+
+CHANNELS_LAST = {"false": False, "true": True, "auto": "auto"}
+
+
+def _positive(name: str, value: int | None) -> None:
+    if value is not None and value < 1:
+        raise ConfigError(f"{name}={value} must be a positive integer.")
+
+
+def _mb(mem: dict[str, Any] | None) -> str:
+    if not mem:
+        return "-"
+    if "error" in mem:
+        return "error"
+    return f"{mem['train_peak_mb']:.0f}"
+
+
+def run_bench(
+    names: tuple[str, ...] = (),
+    *,
+    scenario: str = "paper",
+    device: str = "auto",
+    precision: str = "fp32",
+    channels_last: bool | str = False,
+    compile: bool = False,
+    threads: int | None = None,
+    repeats: int | None = None,
+    quick: bool = False,
+    env: bool = True,
+    ppo: bool = True,
+    memory: bool = True,
+    max_envs: int | None = None,
+    ppo_envs: int = 1,
+    ppo_rollout: int | None = None,
+    log=None,
+) -> dict[str, Any]:
+    """Everything ``drivefx bench`` measures, as a JSON-able dict (arguments checked first)."""
+    from drivefx_core import bench
+    from drivefx_core.scenarios import get_scenario
+    from drivefx_core.speed import check_speed_options, machine_info, resolve_device, resolve_speed, set_threads
+
+    # -- validate everything before measuring anything
+    extractors = bench.resolve_names(names)
+    scenario = get_scenario(scenario).name
+    check_speed_options(precision, channels_last, compile)
+    for n, v in (("--repeats", repeats), ("--max-envs", max_envs), ("--ppo-envs", ppo_envs),
+                 ("--ppo-rollout", ppo_rollout), ("--threads", threads)):
+        _positive(n, v)
+    dev = resolve_device(device)
+    if threads:
+        set_threads(threads)
+    repeats = repeats or (2 if quick else 5)
+    max_envs = max_envs or (os.cpu_count() or 1)
+    rollout = ppo_rollout or (64 if quick else 128)
+    env_steps = 40 if quick else 200
+    obs_shape = bench.scenario_obs_shape(scenario)
+    log = log or (lambda msg: None)
+
+    result: dict[str, Any] = {
+        "scenario": scenario,
+        "obs_shape": list(obs_shape),
+        "requested_speed": {"precision": precision, "channels_last": channels_last, "compile": compile},
+        "repeats": repeats,
+        "quick": quick,
+        "machine": machine_info(dev),
+        "extractors": [],
+        "env": [],
+        "ppo": [],
+    }
+    speeds: dict[str, dict[str, Any]] = {}
+    for name in extractors:
+        log(f"extractor {name} ...")
+        speeds[name] = resolve_speed(name, obs_shape, precision, channels_last, dev, compile=compile)
+        result["extractors"].append(
+            bench.bench_extractor(name, obs_shape, device=dev, repeats=repeats,
+                                  speed=speeds[name], memory=memory)
+        )
+        result["extractors"][-1]["speed_settings"] = speeds[name]
+    if env:
+        for n in range(1, max_envs + 1):
+            log(f"env {scenario} x{n} ...")
+            result["env"].append(bench.env_throughput(scenario, n, env_steps, repeats=1 if quick else 2))
+    if ppo:
+        for name in extractors:
+            log(f"ppo {name} ...")
+            result["ppo"].append(
+                bench.ppo_throughput(name, scenario, n_envs=ppo_envs, rollout=rollout, device=dev,
+                                     speed=speeds[name])
+            )
+    return result
+
+
+def print_tables(result: dict[str, Any], console: Console) -> None:
+    m = result["machine"]
+    console.print(
+        f"[bold]drivefx bench[/bold]  device {m['device']} ({m['device_name']}), torch {m['torch']}, "
+        f"cpu {m['cpu_capability']} bf16 {'yes' if m['bf16_supported'] else 'no'}, "
+        f"{m['threads']} threads; median of {result['repeats']} repeats"
+    )
+    t = Table(title=f"extractors on {tuple(result['obs_shape'])} observations")
+    for col in ("extractor", "speed", "params", "FLOPs/obs", "latency ms (b=1)", "train obs/s (b=64)",
+                "train peak MB"):
+        t.add_column(col, justify="left" if col in ("extractor", "speed") else "right")
+    for r in result["extractors"]:
+        t.add_row(r["extractor"], r["speed_label"], human(r["params"]), human(r["flops"]),
+                  f"{r['latency_ms']:.2f}", f"{r['train_obs_per_s']:.1f}", _mb(r.get("memory")))
+    if result["extractors"]:
+        console.print(t)
+    if result["env"]:
+        t = Table(title=f"scenario {result['scenario']}: env steps/s (random steering)")
+        for col in ("n_envs", "vec env", "steps/s", "per env"):
+            t.add_column(col, justify="right")
+        for r in result["env"]:
+            t.add_row(str(r["n_envs"]), r["vec_env"], f"{r['steps_per_s']:.1f}",
+                      f"{r['steps_per_s'] / r['n_envs']:.1f}")
+        console.print(t)
+    if result["ppo"]:
+        t = Table(title=f"end-to-end PPO on {result['scenario']} (batch 64, 10 epochs)")
+        for col in ("extractor", "speed", "n_envs", "n_steps", "steps/s", "rollout s", "update s"):
+            t.add_column(col, justify="left" if col in ("extractor", "speed") else "right")
+        labels = {r["extractor"]: r["speed_label"] for r in result["extractors"]}
+        for r in result["ppo"]:
+            t.add_row(r["extractor"], labels.get(r["extractor"], "-"), str(r["n_envs"]), str(r["n_steps"]),
+                      f"{r['steps_per_s']:.2f}", f"{r['rollout_seconds']:.2f}", f"{r['update_seconds']:.2f}")
+        console.print(t)
+    console.print(
+        "memory: peak RSS growth of a fresh process over its post-import RSS (VmHWM) on CPU, "
+        "torch.cuda.max_memory_allocated on CUDA. Compare ratios within one run only."
+    )
+
+
+@click.command("bench")
+@click.argument("names", nargs=-1)
+@click.option("--scenario", default="paper", show_default=True, help="Scenario for env and PPO timings.")
+@click.option("--device", default="auto", show_default=True, help="auto | cpu | cuda | cuda:N.")
+@click.option("--precision", type=click.Choice(["fp32", "bf16", "auto"]), default="fp32", show_default=True,
+              help="Extractor precision (auto: measured per backbone).")
+@click.option("--channels-last", "channels_last", type=click.Choice(list(CHANNELS_LAST)), default="false",
+              show_default=True, help="channels_last memory format (auto: measured).")
+@click.option("--compile", "compile_", is_flag=True, help="torch.compile the extractor (slow first calls).")
+@click.option("--threads", type=int, default=None, help="torch intra-op threads (default: torch's).")
+@click.option("--repeats", type=int, default=None, help="Timed repetitions (default 5; 2 with --quick).")
+@click.option("--quick", is_flag=True, help="Fewer repetitions and shorter env/PPO runs.")
+@click.option("--no-env", is_flag=True, help="Skip env steps/s.")
+@click.option("--no-ppo", is_flag=True, help="Skip end-to-end PPO.")
+@click.option("--no-memory", is_flag=True, help="Skip the peak-memory subprocesses.")
+@click.option("--max-envs", type=int, default=None, help="Env timings for 1..N envs (default: CPU cores).")
+@click.option("--ppo-envs", type=int, default=1, show_default=True, help="Envs of the PPO run (SubprocVecEnv if > 1).")
+@click.option("--ppo-rollout", type=int, default=None, help="Steps per PPO rollout, all envs (default 128; 64 quick).")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Also write the JSON to this file.")
+def bench_command(names, scenario, device, precision, channels_last, compile_, threads, repeats, quick,
+                  no_env, no_ppo, no_memory, max_envs, ppo_envs, ppo_rollout, as_json, out) -> None:
+    """Measure NAMES (extractors or fnmatch patterns; default: the paper's four and nature_cnn).
+
+    Per extractor: parameters, FLOPs, batch-1 latency, training obs/s at batch 64
+    (forward, backward, Adam) and peak training memory. Per scenario: env
+    steps/s for 1..cores envs and end-to-end PPO steps/s.
+    """
+    err = Console(stderr=True)
+    result = run_bench(
+        tuple(names), scenario=scenario, device=device, precision=precision,
+        channels_last=CHANNELS_LAST[channels_last], compile=compile_, threads=threads, repeats=repeats,
+        quick=quick, env=not no_env, ppo=not no_ppo, memory=not no_memory, max_envs=max_envs,
+        ppo_envs=ppo_envs, ppo_rollout=ppo_rollout,
+        log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")),
+    )
+    text = json.dumps(result, indent=2)
+    if out:
+        with open(out, "w", encoding="utf-8") as f:
+            f.write(text + "\n")
+    if as_json:
+        click.echo(text)
+    else:
+        print_tables(result, Console())

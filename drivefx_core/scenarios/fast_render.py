@@ -1,0 +1,458 @@
+"""Fast, pixel-exact grey observations for the drivefx scenarios (project issue #5).
+
+Stock highway-env redraws the whole road every frame: ``RoadGraphics.display``
+walks every lane, computes ~55 stripe positions per lane side one by one in
+Python (``lane.position``, ``vec2pix``) and calls ``pygame.draw.line`` for each,
+although nearly all of them are off screen and the road never changes within
+an episode: ~55-60 % of a racetrack step. ``GrayscaleObservation`` then copies
+the surface and converts it with a float64 ``np.dot``.
+
+This module draws the *same pixels* with much less work:
+
+* :class:`StaticRoad` (built once per road geometry and memoised across resets,
+  since every reset rebuilds an identical road) holds each lane side's line
+  style and lane parameters, and each lane's world bounding box over every
+  stripe stock can draw.
+* :meth:`StaticRoad.paint` replaces ``RoadGraphics.display``. Lanes whose box
+  misses the view are skipped (stock draws them entirely off screen). For the
+  others it takes stock's stripe window (``s0`` from stock's
+  ``lane.local_coordinates(surface.origin)``, so the stripe phase and the set
+  of stripes are stock's), evaluates stock's stripe, clipping and
+  ``lane.position`` expressions vectorised with the same float operations in
+  the same order (``StraightLane``, ``SineLane``, ``CircularLane``), converts
+  to pixels as ``WorldSurface.pos2pix`` does (``int`` of ``(x - origin) *
+  scaling``, truncation toward zero, the origin follows the ego) and calls
+  ``pygame.draw.line`` with stock's endpoints and width for every stripe that
+  can touch the surface. Lines are opaque, one colour and not anti-aliased, so
+  order does not matter and a skipped line would have drawn nothing.
+  ``CONTINUOUS_LINE`` sides and lanes of other types are drawn by stock code.
+* :class:`FastEnvViewer` is highway-env's ``EnvViewer`` with that painter;
+  vehicles, road objects and everything else dynamic are drawn by stock code.
+* :class:`FastGrayscaleObservation` converts to grey with integers when that is
+  exact: for non-negative weights that are multiples of 1/256 (the drivefx
+  weights (0.5, 0.5, 0) are) every product and sum of stock's float64 dot is
+  exact, so ``sum(k_i * c_i) >> 8`` gives stock's bytes. Other weights use
+  stock's conversion.
+
+Frames are bit-identical to stock rendering (``tests/test_fast_render.py``
+compares them step by step, and road-only frames at random and pixel-aligned
+origins). Switched on by the env config key ``fast_render`` (``True`` in every
+drivefx scenario; docs/scenarios.md, "Fast rendering"). Only the observation
+viewer changes: ``env.render()`` stays stock.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Any
+
+import numpy as np
+import pygame
+from highway_env.envs.common.graphics import EnvViewer, ObservationGraphics
+from highway_env.envs.common.observation import GrayscaleObservation
+from highway_env.road.graphics import LaneGraphics, RoadGraphics
+from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
+from highway_env.vehicle.graphics import VehicleGraphics
+
+#: Env config key that switches fast rendering on.
+FAST_RENDER_KEY = "fast_render"
+
+#: Static road geometries kept per process (one per distinct road and stripe style).
+MEMO_SIZE = 16
+_MEMO: OrderedDict[tuple, StaticRoad] = OrderedDict()
+
+
+def _lanes(road: Any) -> list[AbstractLane]:
+    """Every lane of ``road`` in stock ``RoadGraphics.display`` order."""
+    graph = road.network.graph
+    return [lane for tos in graph.values() for lanes in tos.values() for lane in lanes]
+
+
+def _stripe_style() -> tuple[float, float, float]:
+    return (LaneGraphics.STRIPE_SPACING, LaneGraphics.STRIPE_LENGTH, LaneGraphics.STRIPE_WIDTH)
+
+
+def _lane_signature(lane: AbstractLane) -> tuple | None:
+    """Hashable geometry of a lane of a known, fully described type (else None)."""
+    kind = type(lane)
+    common = (float(lane.width), tuple(int(t) for t in lane.line_types), float(lane.length))
+    if kind is StraightLane:
+        return ("straight", *map(float, lane.start), *map(float, lane.end), *common)
+    if kind is SineLane:
+        return (
+            "sine",
+            *map(float, lane.start),
+            *map(float, lane.end),
+            float(lane.amplitude),
+            float(lane.pulsation),
+            float(lane.phase),
+            *common,
+        )
+    if kind is CircularLane:
+        return (
+            "circular",
+            *map(float, lane.center),
+            float(lane.radius),
+            float(lane.start_phase),
+            float(lane.end_phase),
+            bool(lane.clockwise),
+            *common,
+        )
+    return None
+
+
+def road_signature(lanes: list[AbstractLane]) -> tuple | None:
+    """Hashable geometry of a whole road (None if a lane type is not known here)."""
+    parts = []
+    for lane in lanes:
+        sig = _lane_signature(lane)
+        if sig is None:
+            return None
+        parts.append(sig)
+    return (_stripe_style(), tuple(parts))
+
+
+_STRAIGHT, _SINE, _CIRCULAR = 0, 1, 2
+_KINDS = {StraightLane: _STRAIGHT, SineLane: _SINE, CircularLane: _CIRCULAR}
+
+
+class StaticRoad:
+    """Static stripe data of one road, and a painter equal to ``RoadGraphics.display``.
+
+    Built once per road geometry: per lane side, its line style and lane
+    parameters, and per lane the world bounding box of every stripe stock can
+    draw (used to skip lanes that cannot reach the view). Every frame, the
+    stripes of the lanes near the view are computed from stock's own window
+    (``s0`` from ``lane.local_coordinates(surface.origin)``) with stock's float
+    expressions, vectorised, so their pixels are stock's.
+    """
+
+    def __init__(self, lanes: list[AbstractLane]) -> None:
+        spacing, stripe_length, _ = _stripe_style()
+        self.lanes = list(lanes)
+        self.spacing, self.stripe_length = spacing, stripe_length
+        #: lanes of other types: drawn by stock ``LaneGraphics.display`` every frame
+        self.fallback_lanes: list[int] = []
+        #: CONTINUOUS_LINE sides (one line whose ends follow the window): stock code
+        self.line_sides: dict[int, list[int]] = {}
+        side_lane, side_kind, extent, lat, length, params = [], [], [], [], [], []
+        n_lanes = len(self.lanes)
+        bbox_lo = np.full((n_lanes, 2), np.inf)
+        bbox_hi = np.full((n_lanes, 2), -np.inf)
+        for i, lane in enumerate(self.lanes):
+            kind = _KINDS.get(type(lane))
+            if kind is None:
+                self.fallback_lanes.append(i)
+                continue
+            lane_length = float(lane.length)
+            for side in range(2):
+                line_type = lane.line_types[side]
+                if line_type == LineType.CONTINUOUS_LINE:
+                    self.line_sides.setdefault(i, []).append(side)
+                    continue
+                if line_type == LineType.STRIPED:
+                    ext = stripe_length  # LaneGraphics.striped_line
+                elif line_type == LineType.CONTINUOUS:
+                    ext = spacing  # LaneGraphics.continuous_curve: chords one spacing long
+                else:
+                    continue
+                side_lat = (side - 0.5) * lane.width_at(0.0)  # constant for these lane types
+                side_lane.append(i)
+                side_kind.append(kind)
+                extent.append(ext)
+                lat.append(side_lat)
+                length.append(lane_length)
+                params.append(self._params(lane, kind))
+                # every stripe this side can ever show: its stock endpoints, for the box
+                for j in range(int(np.ceil(lane_length / spacing)) + 1 if lane_length > 0 else 0):
+                    s_start = min(max(j * spacing, 0.0), lane_length)
+                    s_end = min(max(j * spacing + ext, 0.0), lane_length)
+                    if abs(s_start - s_end) > 0.5 * stripe_length:
+                        for s in (s_start, s_end):
+                            point = np.asarray(lane.position(s, side_lat), dtype=float)
+                            bbox_lo[i] = np.minimum(bbox_lo[i], point)
+                            bbox_hi[i] = np.maximum(bbox_hi[i], point)
+        # stripe ends drawn per frame differ from these by float rounding at most
+        self.bbox_lo, self.bbox_hi = bbox_lo - 1e-6, bbox_hi + 1e-6
+        self.striped_lanes = np.flatnonzero(np.isfinite(bbox_lo[:, 0]))
+        self.line_lanes = sorted(self.line_sides)
+        self.side_lane = np.asarray(side_lane, dtype=np.int64)
+        self.side_kind = np.asarray(side_kind, dtype=np.int64)
+        self.extent = np.asarray(extent, dtype=np.float64)
+        self.lat = np.asarray(lat, dtype=np.float64)
+        self.length = np.asarray(length, dtype=np.float64)
+        self.params = np.asarray(params, dtype=np.float64).reshape(len(side_lane), 9)
+        self._steps: dict[int, np.ndarray] = {}
+
+    @staticmethod
+    def _params(lane: AbstractLane, kind: int) -> list[float]:
+        if kind == _CIRCULAR:
+            return [
+                *map(float, lane.center),
+                float(lane.radius),
+                float(lane.direction),
+                float(lane.start_phase),
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            ]
+        amp, puls, phase = (
+            (float(lane.amplitude), float(lane.pulsation), float(lane.phase))
+            if kind == _SINE
+            else (0.0, 0.0, 0.0)
+        )
+        return [
+            *map(float, lane.start),
+            *map(float, lane.direction),
+            *map(float, lane.direction_lateral),
+            amp,
+            puls,
+            phase,
+        ]
+
+    def _positions(self, kind: int, p: np.ndarray, s: np.ndarray, lat: np.ndarray):
+        """World (x, y) of lane coordinates (s, lat): stock ``lane.position``, vectorised.
+
+        Same float operations in the same order as highway-env's
+        ``StraightLane``/``SineLane``/``CircularLane.position``.
+        """
+        if kind == _CIRCULAR:
+            cx, cy, radius, direction, start_phase = (p[:, k : k + 1] for k in range(5))
+            phi = direction * s / radius + start_phase
+            r = radius - lat * direction
+            return cx + r * np.cos(phi), cy + r * np.sin(phi)
+        sx, sy, dx, dy, lx, ly, amp, puls, phase = (p[:, k : k + 1] for k in range(9))
+        if kind == _SINE:
+            lat = lat + amp * np.sin(puls * s + phase)
+        return sx + s * dx + lat * lx, sy + s * dy + lat * ly
+
+    # ----------------------------------------------------------------- paint
+    def paint(self, surface: Any) -> int:
+        """Draw the road on ``surface`` as ``RoadGraphics.display`` does; return lines drawn."""
+        surface.fill(surface.GREY)
+        width_px, height_px = surface.get_width(), surface.get_height()
+        scaling = surface.scaling
+        origin = surface.origin
+        spacing = self.spacing
+        stripes_count = int(2 * (height_px + width_px) / (spacing * scaling))
+        line_width = max(surface.pix(LaneGraphics.STRIPE_WIDTH), 1)
+        margin = line_width + 2  # px: a line this far outside cannot touch the surface
+        for i in self.fallback_lanes:
+            LaneGraphics.display(self.lanes[i], surface)
+
+        # lanes whose stripes can reach the view (world rectangle, with margin)
+        view_lo = np.asarray(origin, dtype=float) - margin / scaling
+        view_hi = view_lo + (np.array([width_px, height_px], dtype=float) + 2 * margin) / scaling
+        ids = self.striped_lanes
+        near = ids[
+            np.all(self.bbox_hi[ids] >= view_lo, axis=1)
+            & np.all(self.bbox_lo[ids] <= view_hi, axis=1)
+        ].tolist()
+        s0 = np.zeros(len(self.lanes))
+        for i in {*near, *self.line_lanes}:
+            lane = self.lanes[i]
+            # stock LaneGraphics.display: the stripe window follows the surface origin
+            s_origin, _ = lane.local_coordinates(origin)
+            s0[i] = (int(s_origin) // spacing - stripes_count // 2) * spacing
+            for side in self.line_sides.get(i, ()):
+                LaneGraphics.continuous_line(lane, surface, stripes_count, s0[i], side)
+        if not near:
+            return 0
+        steps = self._steps.get(stripes_count)
+        if steps is None:
+            steps = self._steps[stripes_count] = np.arange(stripes_count) * spacing
+        near_mask = np.zeros(len(self.lanes), dtype=bool)
+        near_mask[near] = True
+        chosen = near_mask[self.side_lane]
+        segments: list[np.ndarray] = []
+        for kind in (_STRAIGHT, _SINE, _CIRCULAR):
+            idx = np.flatnonzero(chosen & (self.side_kind == kind))
+            if not len(idx):
+                continue
+            # stock striped_line / continuous_curve and draw_stripes, for many sides at once
+            starts = s0[self.side_lane[idx]][:, None] + steps
+            ends = starts + self.extent[idx][:, None]
+            lane_length = self.length[idx][:, None]
+            starts = np.clip(starts, 0, lane_length)
+            ends = np.clip(ends, 0, lane_length)
+            drawn = np.abs(starts - ends) > 0.5 * self.stripe_length
+            lat = self.lat[idx][:, None]
+            p = self.params[idx]
+            x0, y0 = self._positions(kind, p, starts, lat)
+            x1, y1 = self._positions(kind, p, ends, lat)
+            # stock WorldSurface.pos2pix: int((x - origin_x) * scaling), truncation toward zero
+            seg = np.stack(
+                [
+                    ((x0 - origin[0]) * scaling)[drawn],
+                    ((y0 - origin[1]) * scaling)[drawn],
+                    ((x1 - origin[0]) * scaling)[drawn],
+                    ((y1 - origin[1]) * scaling)[drawn],
+                ],
+                axis=1,
+            ).astype(np.int64)
+            segments.append(seg)
+        seg = np.concatenate(segments) if len(segments) > 1 else segments[0]
+        xa, ya, xb, yb = seg.T
+        outside = (
+            ((xa < -margin) & (xb < -margin))
+            | ((ya < -margin) & (yb < -margin))
+            | ((xa > width_px + margin) & (xb > width_px + margin))
+            | ((ya > height_px + margin) & (yb > height_px + margin))
+        )
+        white = surface.WHITE
+        draw_line = pygame.draw.line
+        visible = seg[~outside].tolist()
+        for xs, ys, xe, ye in visible:
+            draw_line(surface, white, (xs, ys), (xe, ye), line_width)
+        return len(visible)
+
+
+def static_road_for(road: Any, lanes: list[AbstractLane] | None = None) -> StaticRoad:
+    """The :class:`StaticRoad` of ``road``, memoised by geometry when the lanes allow it."""
+    lanes = _lanes(road) if lanes is None else lanes
+    key = road_signature(lanes)
+    if key is None:
+        return StaticRoad(lanes)
+    static = _MEMO.get(key)
+    if static is None:
+        static = StaticRoad(lanes)
+        _MEMO[key] = static
+        while len(_MEMO) > MEMO_SIZE:
+            _MEMO.popitem(last=False)
+    else:
+        _MEMO.move_to_end(key)
+    return static
+
+
+class FastEnvViewer(EnvViewer):
+    """highway-env's ``EnvViewer`` drawing the static road from a :class:`StaticRoad`."""
+
+    _static_road: StaticRoad | None = None
+    _static_lanes: list[AbstractLane] | None = None
+
+    def paint_road(self) -> None:
+        road = self.env.road
+        if road is None:
+            self.sim_surface.fill(self.sim_surface.GREY)
+            return
+        lanes = _lanes(road)
+        cached = self._static_lanes
+        if (
+            self._static_road is None
+            or cached is None
+            or len(cached) != len(lanes)
+            or any(a is not b for a, b in zip(cached, lanes, strict=True))
+        ):
+            self._static_road = static_road_for(road, lanes)
+            self._static_lanes = lanes
+        self._static_road.paint(self.sim_surface)
+
+    def display(self) -> None:
+        """Stock ``EnvViewer.display`` with the road painted by :meth:`paint_road`."""
+        if not self.enabled:
+            return
+        self.sim_surface.move_display_window_to(self.window_position())
+        self.paint_road()
+        if self.vehicle_trajectory:
+            VehicleGraphics.display_trajectory(
+                self.vehicle_trajectory, self.sim_surface, offscreen=self.offscreen
+            )
+        RoadGraphics.display_road_objects(self.env.road, self.sim_surface, offscreen=self.offscreen)
+        if EnvViewer.agent_display:
+            EnvViewer.agent_display(self.agent_surface, self.sim_surface)
+            if not self.offscreen:
+                if self.config["screen_width"] > self.config["screen_height"]:
+                    self.screen.blit(self.agent_surface, (0, self.config["screen_height"]))
+                else:
+                    self.screen.blit(self.agent_surface, (self.config["screen_width"], 0))
+        RoadGraphics.display_traffic(
+            self.env.road,
+            self.sim_surface,
+            simulation_frequency=self.env.config["simulation_frequency"],
+            offscreen=self.offscreen,
+        )
+        ObservationGraphics.display(self.env.observation_type, self.sim_surface)
+        if not self.offscreen:
+            self.screen.blit(self.sim_surface, (0, 0))
+            if self.env.config["real_time_rendering"]:
+                self.clock.tick(self.env.config["simulation_frequency"])
+            pygame.display.flip()
+        if self.SAVE_IMAGES and self.directory:
+            pygame.image.save(self.sim_surface, str(self.directory / f"highway-env_{self.frame}.png"))
+            self.frame += 1
+
+
+def integer_grey_weights(weights: Any) -> tuple[int, int, int] | None:
+    """``k`` with ``weights == k / 256`` (k >= 0), for which integer grey is exact; else None."""
+    try:
+        w = np.asarray(weights, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        return None
+    if w.shape != (3,) or not np.all(np.isfinite(w)) or np.any(w < 0):
+        return None
+    k = w * 256.0
+    if np.any(k != np.round(k)) or np.any(k > 65535):
+        return None
+    return int(k[0]), int(k[1]), int(k[2])
+
+
+def surface_to_grey(surface: pygame.Surface, k: tuple[int, int, int]) -> np.ndarray | None:
+    """(W, H) uint8 grey of ``surface`` with weights ``k / 256``, or None if it cannot be read.
+
+    Equal to stock ``np.dot(rgb, k / 256).clip(0, 255).astype(uint8)``: every
+    product and sum is exact in float64, so the dot is ``sum(k_i c_i) / 256``.
+    """
+    try:
+        rgb = pygame.surfarray.pixels3d(surface)  # (W, H, 3) view, locks the surface
+    except (ValueError, pygame.error):
+        return None
+    try:
+        if k == (128, 128, 0):  # drivefx GREY_WEIGHTS: (R + G) / 2
+            acc = rgb[..., 0].astype(np.uint16)
+            acc += rgb[..., 1]
+            acc >>= 1
+            return acc.astype(np.uint8)
+        acc32 = np.zeros(rgb.shape[:2], dtype=np.uint32)
+        for channel, factor in enumerate(k):
+            if factor:
+                acc32 += rgb[..., channel].astype(np.uint32) * np.uint32(factor)
+        acc32 >>= 8
+        np.minimum(acc32, 255, out=acc32)
+        return acc32.astype(np.uint8)
+    finally:
+        del rgb  # release the surface lock before anything draws on it again
+
+
+class FastGrayscaleObservation(GrayscaleObservation):
+    """``GrayscaleObservation`` with an exact integer grey conversion where possible."""
+
+    def _render_to_grayscale(self) -> np.ndarray:
+        k = integer_grey_weights(self.weights)
+        if k is None:
+            return super()._render_to_grayscale()
+        self.viewer.observer_vehicle = self.observer_vehicle
+        self.viewer.display()
+        grey = surface_to_grey(self.viewer.sim_surface, k)
+        if grey is None:  # unusual surface format: stock conversion of what was drawn
+            raw_rgb = np.moveaxis(self.viewer.get_image(), 0, 1)
+            return np.dot(raw_rgb[..., :3], self.weights).clip(0, 255).astype(np.uint8)
+        return grey
+
+
+def install_fast_rendering(env: Any) -> bool:
+    """Switch ``env``'s grey observation to fast rendering; return whether it was switched.
+
+    Call after every ``define_spaces`` (highway-env makes a new observation
+    type and viewer there). Only a stock ``GrayscaleObservation`` with a stock
+    ``EnvViewer`` is switched (their classes are swapped for the subclasses
+    above; no state changes).
+    """
+    obs = getattr(env, "observation_type", None)
+    if type(obs) is GrayscaleObservation:
+        obs.__class__ = FastGrayscaleObservation
+    if type(obs) is not FastGrayscaleObservation:
+        return False
+    if type(obs.viewer) is EnvViewer:
+        obs.viewer.__class__ = FastEnvViewer
+    return type(obs.viewer) is FastEnvViewer

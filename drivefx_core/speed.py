@@ -1,0 +1,543 @@
+"""Speed options of the extractor: bf16 autocast, channels_last, torch.compile, threads.
+
+Every option is off by default (fp32, contiguous NCHW, eager: SB3's defaults,
+the baseline). ``"auto"`` never assumes: it times a PPO-sized training step
+(forward + backward + Adam at batch 64) for each candidate setting on this
+machine, picks the fastest, and caches the decision (see :func:`resolve_speed`).
+On the 2-core AVX512-BF16/AMX CPU the field notes measured MobileNetV3-Small
+*slower* in bf16, so a per-backbone measurement is the only safe rule.
+
+What the options change:
+
+* ``precision="bf16"``: the extractor's forward runs under
+  ``torch.autocast(device, torch.bfloat16)`` (convolutions and matmuls in bf16,
+  reductions in fp32) and its output is cast back to float32, so SB3's policy
+  and value heads stay in fp32. Numerics change (about 3 significant digits in
+  the convolutions): :func:`resolve_speed` reports it so a trial can record it.
+* ``channels_last=True``: the backbone's 4-D weights and the input are stored
+  NHWC (``torch.channels_last``). Same maths; results equal up to float
+  rounding order.
+* ``compile=True``: the extractor's forward goes through ``torch.compile``
+  (inductor; needs a C++ compiler on CPU). The first calls per input shape
+  compile (tens of seconds); worthwhile for long runs only.
+* :func:`set_threads`: torch intra-op / inter-op thread counts (process-wide).
+
+The harness records :func:`resolve_speed`'s dict and passes
+:func:`speed_kwargs` of it to ``policy_kwargs`` (concrete values, no "auto"),
+so a trial's fingerprint names what really ran.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from drivefx_core.errors import ConfigError
+
+#: The speed options DrivefxExtractor accepts, with their defaults (the baseline).
+SPEED_DEFAULTS: dict[str, Any] = {"precision": "fp32", "channels_last": False, "compile": False}
+PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "auto")
+CHANNELS_LAST_VALUES: tuple[Any, ...] = (False, True, "auto")
+
+CACHE_ENV_VAR = "DRIVEFX_CACHE_DIR"
+CACHE_FILE = "speed.json"
+CACHE_FORMAT = 1
+#: Batch of the calibration step: PPO's default minibatch.
+CALIBRATION_BATCH = 64
+CALIBRATION_REPEATS = 3
+#: A candidate that is not the baseline (fp32, NCHW) must be this much faster to be chosen.
+CALIBRATION_MARGIN = 0.05
+
+CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
+
+
+# -- the machine ---------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=1)
+def _cpuinfo() -> tuple[frozenset[str], str]:
+    flags: set[str] = set()
+    model = platform.processor() or platform.machine()
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+        for line in f:
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key == "flags" and not flags:
+                flags = set(value.split())
+            elif key == "model name" and value.strip():
+                model = value.strip()
+    return frozenset(flags), model
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU feature flags of ``/proc/cpuinfo`` (empty where there is none)."""
+    return _cpuinfo()[0]
+
+
+def cpu_model() -> str:
+    return _cpuinfo()[1]
+
+
+def cpu_capability() -> str:
+    """torch's dispatch level for this CPU (``AVX512``, ``AVX2``, ``DEFAULT`` ...)."""
+    import torch
+
+    try:
+        return str(torch.backends.cpu.get_cpu_capability())
+    except Exception:  # very old torch
+        return "unknown"
+
+
+def cpu_bf16_flags() -> list[str]:
+    """The native-bf16 CPU flags present (``avx512_bf16``, ``amx_bf16``)."""
+    return sorted(f for f in CPU_BF16_FLAGS if f in cpu_flags())
+
+
+def resolve_device(device: Any = "auto"):
+    """``torch.device`` for ``"auto"`` (CUDA when available, as SB3), a name or a device."""
+    import torch
+
+    if isinstance(device, torch.device):
+        return device
+    if device in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device={device!r} but torch sees no CUDA device; use device='cpu' or 'auto'.")
+    return dev
+
+
+def bf16_supported(device: Any = "cpu") -> bool:
+    """Native bf16 maths on ``device``: CUDA ``is_bf16_supported()``; CPU AVX512-BF16 or AMX.
+
+    On a CPU without them autocast still runs bf16, emulated and slow, so "auto"
+    does not try it there.
+    """
+    import torch
+
+    dev = resolve_device(device)
+    if dev.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    if dev.type != "cpu":
+        return False
+    if cpu_bf16_flags():
+        return True
+    with contextlib.suppress(Exception):
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()) and "AVX512" in cpu_capability()
+    return False
+
+
+def device_name(device: Any) -> str:
+    import torch
+
+    dev = resolve_device(device)
+    if dev.type == "cuda":
+        return torch.cuda.get_device_name(dev)
+    return cpu_model()
+
+
+def machine_info(device: Any = "auto") -> dict[str, Any]:
+    """What a speed decision depends on besides the model: device, torch, CPU, threads."""
+    import torch
+
+    dev = resolve_device(device)
+    return {
+        "device": dev.type,
+        "device_name": device_name(dev),
+        "torch": torch.__version__,
+        "cpu_capability": cpu_capability(),
+        "cpu_bf16_flags": cpu_bf16_flags(),
+        "bf16_supported": bf16_supported(dev),
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+    }
+
+
+# -- threads ---------------------------------------------------------------------
+
+
+def set_threads(n: int | None = None, interop: int | None = None) -> dict[str, int]:
+    """Set torch's intra-op (``n``) and inter-op threads; return the previous values.
+
+    ``None`` leaves a count alone; ``0`` means torch's default (one per core).
+    ``torch.set_num_interop_threads`` works only before torch's first parallel
+    work; later it is skipped and the current value is kept (and returned).
+    Process-wide: SubprocVecEnv workers are separate processes and unaffected.
+    """
+    import torch
+
+    prev = {"num_threads": torch.get_num_threads(), "interop_threads": torch.get_num_interop_threads()}
+    for name, value in (("n", n), ("interop", interop)):
+        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
+            raise ConfigError(f"set_threads: {name}={value!r} must be an integer >= 0 (0 = torch default).")
+    if n is not None:
+        torch.set_num_threads(n or (os.cpu_count() or 1))
+    if interop is not None:
+        with contextlib.suppress(RuntimeError):  # "cannot set ... after parallel work has started"
+            torch.set_num_interop_threads(interop or (os.cpu_count() or 1))
+    return prev
+
+
+@contextlib.contextmanager
+def threads(n: int | None = None) -> Iterator[None]:
+    """``with threads(1):`` runs the block with ``n`` intra-op threads, then restores them."""
+    import torch
+
+    prev = torch.get_num_threads()
+    if n is not None:
+        set_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(prev)
+
+
+# -- options ----------------------------------------------------------------------
+
+
+def check_speed_options(precision: Any = "fp32", channels_last: Any = False, compile: Any = False) -> None:
+    """Raise a one-line :class:`ConfigError` for a speed option value that is not valid."""
+    if precision not in PRECISIONS:
+        raise ConfigError(
+            f"precision={precision!r} is not valid; use one of {', '.join(map(repr, PRECISIONS))} "
+            "(fp32 is SB3's default; auto measures which is faster)."
+        )
+    if not (channels_last in CHANNELS_LAST_VALUES and (isinstance(channels_last, bool) or channels_last == "auto")):
+        raise ConfigError(
+            f"channels_last={channels_last!r} is not valid; use False, True or 'auto'."
+        )
+    if not isinstance(compile, bool):
+        raise ConfigError(f"compile={compile!r} is not valid; use False or True.")
+
+
+def candidates(precision: Any, channels_last: Any, device: Any) -> list[tuple[str, bool]]:
+    """The concrete (precision, channels_last) pairs "auto" chooses from."""
+    precs = ["fp32", "bf16"] if precision == "auto" else [precision]
+    if precision == "auto" and not bf16_supported(device):
+        precs = ["fp32"]
+    cls = [False, True] if channels_last == "auto" else [bool(channels_last)]
+    return [(p, c) for p in precs for c in cls]
+
+
+def label(precision: str, channels_last: bool, compile: bool = False) -> str:
+    """``fp32``, ``bf16+channels_last``, ``fp32+compile`` ..."""
+    parts = [precision] + (["channels_last"] if channels_last else []) + (["compile"] if compile else [])
+    return "+".join(parts)
+
+
+def speed_kwargs(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The concrete ``precision``/``channels_last``/``compile`` of a :func:`resolve_speed` result.
+
+    Pass them to ``policy_kwargs`` (or ``DrivefxExtractor``) so what runs, and
+    what the trial's fingerprint records, is never "auto".
+    """
+    return {k: settings[k] for k in SPEED_DEFAULTS}
+
+
+def is_default(settings: Mapping[str, Any]) -> bool:
+    return all(settings.get(k, v) == v for k, v in SPEED_DEFAULTS.items())
+
+
+# -- the cache ------------------------------------------------------------------------
+
+
+def cache_dir() -> Path:
+    """``$DRIVEFX_CACHE_DIR``, else ``$XDG_CACHE_HOME/drivefx``, else ``~/.cache/drivefx``."""
+    env = os.environ.get(CACHE_ENV_VAR)
+    if env:
+        return Path(env)
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "drivefx"
+
+
+def cache_path() -> Path:
+    return cache_dir() / CACHE_FILE
+
+
+def _read_cache(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    if not isinstance(data, dict) or data.get("format") != CACHE_FORMAT:
+        return {}
+    entries = data.get("entries")
+    return entries if isinstance(entries, dict) else {}
+
+
+def _write_cache_entry(path: Path, key: str, entry: Mapping[str, Any]) -> None:
+    """Merge one entry into the cache file, atomically (temp file + ``os.replace``)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        entries = _read_cache(path)
+        entries[key] = dict(entry)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".speed-", suffix=".json")
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            json.dump({"format": CACHE_FORMAT, "entries": entries}, f, indent=1, sort_keys=True)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only home must not stop training: the decision is just not cached
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in sorted(value.items(), key=lambda kv: str(kv[0]))}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, str | int | float | bool) or value is None:
+        return value
+    return repr(value)
+
+
+def cache_key(
+    extractor: str,
+    obs_shape: Sequence[int],
+    device: Any,
+    cands: Sequence[tuple[str, bool]],
+    *,
+    compile: bool = False,
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    batch_size: int = CALIBRATION_BATCH,
+) -> tuple[str, dict[str, Any]]:
+    """``(digest, fields)``: one decision per extractor, shape, device, torch, CPU and threads."""
+    m = machine_info(device)
+    fields = {
+        "extractor": extractor,
+        "obs_shape": [int(s) for s in obs_shape],
+        "device": m["device"],
+        "device_name": m["device_name"],
+        "torch": m["torch"],
+        "cpu_capability": m["cpu_capability"],
+        "cpu_bf16_flags": m["cpu_bf16_flags"],
+        "threads": m["threads"],
+        "candidates": [label(p, c) for p, c in cands],
+        "compile": bool(compile),
+        "batch_size": int(batch_size),
+        "extractor_kwargs": _jsonable(dict(extractor_kwargs or {})),
+    }
+    digest = hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:20]
+    return digest, fields
+
+
+# -- timing ---------------------------------------------------------------------------
+
+
+def synchronize(device: Any) -> None:
+    import torch
+
+    if resolve_device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def train_step_fn(module, device: Any, batch_size: int, obs_shape: Sequence[int], seed: int = 0) -> Callable[[], None]:
+    """A closure doing one PPO-like training step: forward, a linear head, backward, Adam.
+
+    The input is a float batch in [0, 1] (what SB3's ``preprocess_obs`` gives the extractor).
+    """
+    import torch
+
+    dev = resolve_device(device)
+    module.to(dev).train()
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.rand((batch_size, *obs_shape), generator=gen).to(dev)
+    head = torch.nn.Linear(module.features_dim, 2).to(dev)
+    opt = torch.optim.Adam([*module.parameters(), *head.parameters()], lr=3e-4)
+
+    def step() -> None:
+        out = head(module(x))
+        loss = out.pow(2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    return step
+
+
+def time_call(fn: Callable[[], Any], device: Any) -> float:
+    """Seconds ``fn()`` takes, synchronising CUDA before and after."""
+    synchronize(device)
+    t0 = time.perf_counter()
+    fn()
+    synchronize(device)
+    return time.perf_counter() - t0
+
+
+def interleaved(fns: Mapping[str, Callable[[], Any]], repeats: int, device: Any, warmup: int = 1) -> dict[str, list[float]]:
+    """Time every fn ``repeats`` times, round-robin (A B C A B C ...), after ``warmup`` calls each.
+
+    Round-robin spreads a noisy neighbour's load over every candidate alike.
+    """
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for r in range(repeats):
+        order = list(fns) if r % 2 == 0 else list(reversed(list(fns)))
+        for k in order:
+            times[k].append(time_call(fns[k], device))
+    return times
+
+
+# -- calibration and resolution ------------------------------------------------------------
+
+
+def _build(extractor: str, obs_shape: Sequence[int], extractor_kwargs: Mapping[str, Any], **speed: Any):
+    import gymnasium as gym
+    import numpy as np
+
+    from drivefx_core.extractor import build_extractor
+
+    space = gym.spaces.Box(0, 255, tuple(int(s) for s in obs_shape), np.uint8)
+    kw = {k: v for k, v in dict(extractor_kwargs).items() if k not in ("pretrained", "weights")}
+    return build_extractor(extractor, space, **kw, **speed)
+
+
+def calibrate(
+    extractor: str,
+    obs_shape: Sequence[int],
+    cands: Sequence[tuple[str, bool]],
+    device: Any = "auto",
+    *,
+    compile: bool = False,
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    batch_size: int = CALIBRATION_BATCH,
+    repeats: int = CALIBRATION_REPEATS,
+) -> dict[str, Any]:
+    """Time a training step per candidate (interleaved, median); return the decision.
+
+    The baseline (fp32, NCHW, when it is a candidate) is kept unless another
+    candidate is more than :data:`CALIBRATION_MARGIN` faster: a change of
+    numerics or layout must buy a real speed-up.
+    """
+    import torch
+
+    dev = resolve_device(device)
+    fns = {}
+    with torch.inference_mode(False), torch.enable_grad():
+        for p, c in cands:
+            module = _build(extractor, obs_shape, extractor_kwargs or {}, precision=p, channels_last=c, compile=compile)
+            fns[label(p, c)] = train_step_fn(module, dev, batch_size, obs_shape)
+        times = interleaved(fns, max(1, int(repeats)), dev, warmup=1)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    obs_per_s = {k: batch_size / v for k, v in med.items()}
+    best = min(med, key=med.get)
+    base = label("fp32", False)
+    if base in med and best != base and med[best] > med[base] * (1 - CALIBRATION_MARGIN):
+        best = base
+    p, c = next((p, c) for p, c in cands if label(p, c) == best)
+    return {
+        "precision": p,
+        "channels_last": c,
+        "obs_per_s": {k: round(v, 2) for k, v in obs_per_s.items()},
+        "seconds": {k: [round(t, 5) for t in v] for k, v in times.items()},
+        "batch_size": int(batch_size),
+        "repeats": int(repeats),
+        "margin": CALIBRATION_MARGIN,
+        "measured_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+def resolve_speed(
+    extractor: str,
+    obs_shape: Sequence[int] = (1, 150, 150),
+    precision: str = "fp32",
+    channels_last: bool | str = False,
+    device: Any = "auto",
+    *,
+    compile: bool = False,
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    batch_size: int = CALIBRATION_BATCH,
+    repeats: int = CALIBRATION_REPEATS,
+    use_cache: bool = True,
+    recalibrate: bool = False,
+) -> dict[str, Any]:
+    """The concrete speed settings for ``extractor`` on ``device``, as a JSON-able dict.
+
+    Explicit values are returned as they are. ``"auto"`` (precision and/or
+    channels_last) is decided by :func:`calibrate`, cached in
+    ``$DRIVEFX_CACHE_DIR/speed.json`` (default ``~/.cache/drivefx/speed.json``)
+    per extractor, options, observation shape, device, torch version, CPU
+    capability and thread count; a cached decision is reused unless
+    ``recalibrate``. Keys of the result:
+
+    ``precision``, ``channels_last``, ``compile`` (concrete: pass
+    :func:`speed_kwargs` of this to ``policy_kwargs``); ``requested`` (what was
+    asked); ``label`` (e.g. ``bf16+channels_last``); ``numerics`` (``"fp32"`` or
+    ``"bf16 autocast in the extractor, fp32 output"``); ``source``
+    (``explicit`` | ``cache`` | ``calibrated`` | ``only-candidate``);
+    ``calibration`` (timings, or None); ``cache_file``; and
+    :func:`machine_info` (device, torch, cpu_capability, bf16_supported, threads...).
+    """
+    from drivefx_core.registry import get_registry
+
+    check_speed_options(precision, channels_last, compile)
+    name = get_registry().get(extractor).name
+    dev = resolve_device(device)
+    requested = {"precision": precision, "channels_last": channels_last, "compile": compile}
+    cands = candidates(precision, channels_last, dev)
+    source, calibration = "explicit", None
+    path = cache_path()
+    if len(cands) > 1:
+        key, fields = cache_key(name, obs_shape, dev, cands, compile=compile,
+                                extractor_kwargs=extractor_kwargs, batch_size=batch_size)
+        entry = _read_cache(path).get(key) if use_cache and not recalibrate else None
+        if entry and {"precision", "channels_last"} <= set(entry):
+            source, calibration = "cache", entry
+        else:
+            calibration = calibrate(name, obs_shape, cands, dev, compile=compile,
+                                    extractor_kwargs=extractor_kwargs, batch_size=batch_size,
+                                    repeats=repeats)
+            calibration["key"] = fields
+            source = "calibrated"
+            if use_cache:
+                _write_cache_entry(path, key, calibration)
+        prec, cl = calibration["precision"], bool(calibration["channels_last"])
+    else:
+        prec, cl = cands[0]
+        if "auto" in (precision, channels_last):
+            source = "only-candidate"
+    return {
+        "extractor": name,
+        "obs_shape": [int(s) for s in obs_shape],
+        "precision": prec,
+        "channels_last": cl,
+        "compile": bool(compile),
+        "label": label(prec, cl, compile),
+        "numerics": "bf16 autocast in the extractor, fp32 output" if prec == "bf16" else "fp32",
+        "requested": requested,
+        "source": source,
+        "calibration": calibration,
+        "cache_file": str(path) if len(cands) > 1 and use_cache else None,
+        **machine_info(dev),
+    }
+
+
+__all__ = [
+    "CACHE_ENV_VAR",
+    "PRECISIONS",
+    "SPEED_DEFAULTS",
+    "bf16_supported",
+    "cache_path",
+    "calibrate",
+    "check_speed_options",
+    "cpu_bf16_flags",
+    "cpu_capability",
+    "interleaved",
+    "machine_info",
+    "resolve_device",
+    "resolve_speed",
+    "set_threads",
+    "speed_kwargs",
+    "threads",
+    "train_step_fn",
+]
