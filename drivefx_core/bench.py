@@ -531,11 +531,103 @@ def ppo_update_fn(
 # -- the memory worker entry point ---------------------------------------------------------
 
 
+def _update_worker(args: Mapping[str, Any]) -> dict[str, Any]:
+    import torch
+
+    from drivefx_core.extractor import policy_kwargs
+
+    if args.get("threads"):
+        torch.set_num_threads(int(args["threads"]))
+    fn, _ = ppo_update_fn(tuple(args["obs_shape"]), policy_kwargs(args["extractor"], **args.get("speed", {})),
+                          samples=int(args["samples"]), device=args["device"])
+    times = interleaved({"update": fn}, int(args["repeats"]), args["device"], warmup=1)["update"]
+    return {"seconds": times, "threads": torch.get_num_threads(),
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}
+
+
+def _ppo_worker(args: Mapping[str, Any]) -> dict[str, Any]:
+    import torch
+
+    if args.get("threads"):
+        torch.set_num_threads(int(args["threads"]))
+    kw = dict(args)
+    name, scenario = kw.pop("extractor"), kw.pop("scenario")
+    kw.pop("threads", None)
+    out = ppo_throughput(name, scenario, **kw)
+    out.update(threads=torch.get_num_threads(), omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"))
+    return out
+
+
+def _run_worker(worker: str, args: Mapping[str, Any], env: Mapping[str, str | None] | None,
+                timeout: float) -> dict[str, Any]:
+    """Run a worker of this module in a fresh process; ``env`` values of None unset a variable."""
+    full_env = dict(os.environ)
+    for k, v in dict(env or {}).items():
+        if v is None:
+            full_env.pop(k, None)
+        else:
+            full_env[k] = v
+    full_env.setdefault("SDL_VIDEODRIVER", "offscreen")
+    proc = subprocess.run(
+        [sys.executable, "-m", "drivefx_core.bench", worker, json.dumps(args)],
+        capture_output=True, text=True, timeout=timeout, env=full_env,
+    )
+    for line in reversed(proc.stdout.strip().splitlines()):
+        if line.startswith("{"):
+            return json.loads(line)
+    err = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+    raise RuntimeError(f"{worker} failed (exit {proc.returncode}): {err}")
+
+
+def ppo_in_subprocess(
+    extractor: str,
+    scenario: str = "paper",
+    *,
+    env: Mapping[str, str] | None = None,
+    threads: int | None = None,
+    timeout: float = 1800,
+    **kwargs: Any,
+) -> dict[str, Any]:
+    """:func:`ppo_throughput` in a fresh process with extra ``env`` variables (e.g. ``OMP_WAIT_POLICY``)."""
+    if "device" in kwargs:
+        kwargs["device"] = str(resolve_device(kwargs["device"]))
+    if kwargs.get("speed"):
+        kwargs["speed"] = speed_kwargs(kwargs["speed"]) | {"label": kwargs["speed"].get("label")}
+    args = {"extractor": extractor, "scenario": scenario, "threads": threads, **kwargs}
+    return _run_worker("ppo-worker", args, env, timeout)
+
+
+def update_in_subprocess(
+    extractor: str,
+    obs_shape: Sequence[int],
+    *,
+    samples: int = 128,
+    repeats: int = 2,
+    device: Any = "cpu",
+    speed: Mapping[str, Any] | None = None,
+    threads: int | None = None,
+    env: Mapping[str, str] | None = None,
+    timeout: float = 900,
+) -> dict[str, Any]:
+    """PPO update timing (:func:`ppo_update_fn`) in a fresh process with extra ``env`` variables.
+
+    For settings fixed at process start, such as ``OMP_WAIT_POLICY``, which
+    OpenMP reads once when torch loads it.
+    """
+    args = {"extractor": extractor, "obs_shape": list(obs_shape), "samples": samples, "repeats": repeats,
+            "device": str(resolve_device(device)), "speed": speed_kwargs(speed) if speed else {},
+            "threads": threads}
+    return _run_worker("update-worker", args, env, timeout)
+
+
+WORKERS = {"memory-worker": _memory_worker, "update-worker": _update_worker, "ppo-worker": _ppo_worker}
+
+
 def _main(argv: Sequence[str]) -> int:
-    if len(argv) == 2 and argv[0] == "memory-worker":
-        print(json.dumps(_memory_worker(json.loads(argv[1]))), flush=True)
+    if len(argv) == 2 and argv[0] in WORKERS:
+        print(json.dumps(WORKERS[argv[0]](json.loads(argv[1]))), flush=True)
         return 0
-    print("usage: python -m drivefx_core.bench memory-worker JSON", file=sys.stderr)
+    print(f"usage: python -m drivefx_core.bench {{{'|'.join(WORKERS)}}} JSON", file=sys.stderr)
     return 2
 
 

@@ -456,8 +456,8 @@ def resolve_speed(
     *,
     compile: bool = False,
     extractor_kwargs: Mapping[str, Any] | None = None,
-    batch_size: int = CALIBRATION_BATCH,
-    repeats: int = CALIBRATION_REPEATS,
+    batch_size: int | None = None,
+    repeats: int | None = None,
     use_cache: bool = True,
     recalibrate: bool = False,
 ) -> dict[str, Any]:
@@ -468,7 +468,8 @@ def resolve_speed(
     ``$DRIVEFX_CACHE_DIR/speed.json`` (default ``~/.cache/drivefx/speed.json``)
     per extractor, options, observation shape, device, torch version, CPU
     capability and thread count; a cached decision is reused unless
-    ``recalibrate``. Keys of the result:
+    ``recalibrate``. ``batch_size`` and ``repeats`` of the calibration default
+    to :data:`CALIBRATION_BATCH` (64) and :data:`CALIBRATION_REPEATS` (3). Keys of the result:
 
     ``precision``, ``channels_last``, ``compile`` (concrete: pass
     :func:`speed_kwargs` of this to ``policy_kwargs``); ``requested`` (what was
@@ -481,6 +482,8 @@ def resolve_speed(
     from drivefx_core.registry import get_registry
 
     check_speed_options(precision, channels_last, compile)
+    batch_size = int(batch_size or CALIBRATION_BATCH)
+    repeats = int(repeats or CALIBRATION_REPEATS)
     name = get_registry().get(extractor).name
     dev = resolve_device(device)
     requested = {"precision": precision, "channels_last": channels_last, "compile": compile}

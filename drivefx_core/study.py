@@ -431,13 +431,21 @@ def _study_lock(out: Path):
                 path.unlink()
 
 
+def _executor(executor: Executor | str | None, progress: bool = False) -> Executor:
+    if isinstance(executor, str):
+        from drivefx_core.executors import make_executor
+
+        return make_executor(executor, progress=progress)
+    return executor or LocalExecutor()
+
+
 def run_study(
     plan: StudyPlan,
-    executor: Executor | None = None,
+    executor: Executor | str | None = None,
     on_result: Callable[[TrialResult], None] | None = None,
 ) -> Summary:
     """Run the plan's unfinished trials with ``executor`` and write the summary files."""
-    executor = executor or LocalExecutor()
+    executor = _executor(executor)
     write_study_record(plan)
     with _study_lock(plan.out):
         try:
@@ -459,7 +467,7 @@ def compare(
     sets: Sequence[str] = (),
     overrides: Mapping[str, Any] | None = None,
     pretrained: bool | None = None,
-    executor: Executor | None = None,
+    executor: Executor | str | None = None,
     progress: bool = False,
     on_result: Callable[[TrialResult], None] | None = None,
     command: Sequence[str] | None = None,
@@ -475,8 +483,10 @@ def compare(
     :param sets: ``--set`` strings (``"ppo.n_steps=256"``).
     :param overrides: a dict of dotted or nested keys, e.g. ``{"ppo.learning_rate": 1e-4}``.
     :param pretrained: pretrained variants where weights exist (the paper's Fig. 7).
-    :param executor: defaults to :class:`LocalExecutor`.
+    :param executor: an :class:`Executor`, or ``"local"`` (default) / ``"ray"``
+        (:mod:`drivefx_core.executors`; docs/scaling.md).
     """
+    executor = _executor(executor, progress)  # before planning: a missing Ray fails fast
     plan = plan_study(
         extractors, steps=steps, seeds=seeds, scenario=scenario, out=out, config=config,
         sets=sets, overrides=overrides, pretrained=pretrained,

@@ -51,7 +51,13 @@ def run_bench(
     """Everything ``drivefx bench`` measures, as a JSON-able dict (arguments checked first)."""
     from drivefx_core import bench
     from drivefx_core.scenarios import get_scenario
-    from drivefx_core.speed import check_speed_options, machine_info, resolve_device, resolve_speed, set_threads
+    from drivefx_core.speed import (
+        check_speed_options,
+        machine_info,
+        resolve_device,
+        resolve_speed,
+        set_threads,
+    )
 
     # -- validate everything before measuring anything
     extractors = bench.resolve_names(names)

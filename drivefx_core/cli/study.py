@@ -116,13 +116,28 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 @click.option("--config", "config_file", metavar="FILE", help="TOML or YAML config file (e.g. configs/paper.toml).")
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=_SET_HELP)
 @click.option("--progress/--no-progress", default=True, help="Rich progress bar (on a terminal).")
-def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_file, sets, progress):
+@click.option("--executor", "executor_name", default="local", metavar="local|ray",
+              help="Where trials run: local (one after another, here) or ray (one Ray task per "
+                   "trial; pip install 'drivefx[ray]'; docs/scaling.md).")
+@click.option("--address", metavar="ADDR",
+              help="Ray cluster to join (auto, HOST:6379, ray://HOST:10001); default: a local one.")
+@click.option("--cpus-per-trial", metavar="N", help="Ray: CPUs per trial (default train.n_envs).")
+@click.option("--gpus-per-trial", metavar="X",
+              help="Ray: GPUs per trial, fractions allowed (default: a share of the cluster's GPUs).")
+@click.option("--report/--no-report", default=True, expose_value=False,
+              callback=lambda ctx, _param, value: ctx.meta.__setitem__("drivefx.report", value),
+              help="Write STUDY/report/ (drivefx report) at the end; a failed report only warns.")
+def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_file, sets, progress,
+                    executor_name, address, cpus_per_trial, gpus_per_trial):
     """Train and evaluate every EXTRACTOR x seed, then summarise (default: the paper's four).
 
     Rerunning the same command skips finished trials and resumes the others.
     """
+    from drivefx_core.executors import make_executor
     from drivefx_core.study import plan_study, run_study
 
+    executor = make_executor(executor_name, address=address, cpus_per_trial=cpus_per_trial,
+                             gpus_per_trial=gpus_per_trial, progress=progress)
     plan = plan_study(
         list(extractors) or None, steps=_int(steps, "--steps"), seeds=_int(seeds, "--seeds"),
         scenario=scenario, out=out, config=config_file, sets=sets, pretrained=pretrained,
@@ -135,10 +150,17 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
         f"on {plan.config.env.scenario}, {plan.config.train.steps:,} steps each; "
         f"{n - todo} done already, {todo} to run."
     )
-    summary = run_study(plan, on_result=lambda r: click.echo(_result_line(r)))
+    summary = run_study(plan, executor, on_result=lambda r: click.echo(_result_line(r)))
     console = _console()
     console.print(summary.rich_table())
     click.echo(f"Summary: {plan.out}/summary.csv, {plan.out}/summary.md")
+    if click.get_current_context().meta.get("drivefx.report", True):  # --no-report skips it
+        try:  # never fails the compare: report_after_compare prints a warning instead
+            from drivefx_core.report import report_after_compare
+
+            report_after_compare(plan.out)
+        except Exception as exc:
+            click.echo(f"Warning: no report ({type(exc).__name__}: {exc}).", err=True)
     if summary.missing:
         lines = ", ".join(f"{m['label']} seed {m['seed']} ({m['state']})" for m in summary.missing)
         raise DrivefxError(

@@ -50,6 +50,7 @@ from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle  # noqa
 
 from drivefx_core.scenarios.fast_render import (  # noqa: E402
     FAST_RENDER_KEY,
+    fast_render_enabled,
     install_fast_rendering,
 )
 
@@ -183,7 +184,7 @@ class DrivefxEnvMixin:
     # ----------------------------------------------------------------- spaces
     def define_spaces(self) -> None:
         super().define_spaces()  # type: ignore[misc]
-        if self.config.get(FAST_RENDER_KEY, False):  # a new viewer comes with every call
+        if fast_render_enabled(self.config):  # a new viewer comes with every call
             install_fast_rendering(self)
         w, h = self.observation_type.observation_shape
         self.observation_space = spaces.Box(

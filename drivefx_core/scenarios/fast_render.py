@@ -54,6 +54,8 @@ from highway_env.road.graphics import LaneGraphics, RoadGraphics
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
 from highway_env.vehicle.graphics import VehicleGraphics
 
+from drivefx_core.errors import ConfigError
+
 #: Env config key that switches fast rendering on.
 FAST_RENDER_KEY = "fast_render"
 
@@ -379,7 +381,9 @@ class FastEnvViewer(EnvViewer):
                 self.clock.tick(self.env.config["simulation_frequency"])
             pygame.display.flip()
         if self.SAVE_IMAGES and self.directory:
-            pygame.image.save(self.sim_surface, str(self.directory / f"highway-env_{self.frame}.png"))
+            pygame.image.save(
+                self.sim_surface, str(self.directory / f"highway-env_{self.frame}.png")
+            )
             self.frame += 1
 
 
@@ -438,6 +442,17 @@ class FastGrayscaleObservation(GrayscaleObservation):
             raw_rgb = np.moveaxis(self.viewer.get_image(), 0, 1)
             return np.dot(raw_rgb[..., :3], self.weights).clip(0, 255).astype(np.uint8)
         return grey
+
+
+def fast_render_enabled(config: Any) -> bool:
+    """``config[FAST_RENDER_KEY]`` (False when absent); ``ConfigError`` unless it is a bool."""
+    value = config.get(FAST_RENDER_KEY, False)
+    if not isinstance(value, bool | np.bool_):
+        raise ConfigError(
+            f"config[{FAST_RENDER_KEY!r}]={value!r} is not valid: it must be True (fast, "
+            f"bit-identical drawing) or False (stock highway-env drawing)."
+        )
+    return bool(value)
 
 
 def install_fast_rendering(env: Any) -> bool:

@@ -1,0 +1,408 @@
+#!/usr/bin/env python
+"""Speed ratios of drivefx against plain baselines, all measured in this one run.
+
+    .venv/bin/python benchmarks/bench_ratios.py [--quick] [--device auto] [--out FILE]
+
+Every ratio compares two things timed in the same process, round-robin
+(A B B A ...), after a warm-up, as the median of the repetitions: on a shared,
+noisy machine only such ratios mean anything. Sections:
+
+(a) harness overhead: drivefx's PPO loop (``drivefx_core.trial.run_trial``:
+    callbacks, checkpoints, CSV + TensorBoard logs) against a bare SB3 script
+    with the same extractor, PPO settings, seeds and env (same computation);
+    and PPO's update with drivefx's ``nature_cnn`` (``DrivefxExtractor``)
+    against the same update with SB3's own ``NatureCNN``.
+(b) speed options: SB3's real ``PPO.train()`` on a filled rollout buffer, per
+    extractor, with SB3 defaults (fp32, NCHW) against ``precision="auto",
+    channels_last="auto"`` as decided by drivefx's calibration in this run.
+(c) env: the paper scenario's steps/s against stock highway-env racetrack-v1
+    with the same config (GrayscaleObservation 150x150, same scaling, weights,
+    actions and opponents), random steering, 1 env and SubprocVecEnv.
+    Then the same with every speed option, the thread setting
+    ``OMP_WAIT_POLICY=PASSIVE`` included: that one is read once when torch
+    loads OpenMP, so SB3 defaults and drivefx's settings each run in fresh
+    processes, alternated.
+(d) end to end: ``PPO.learn`` steps/s of the paper's compare (its four
+    extractors) with SB3 defaults (1 env, fp32) against the speed options plus
+    ``OMP_WAIT_POLICY=PASSIVE`` and ``SubprocVecEnv`` with one env per core,
+    each run in a fresh process, alternated.
+(e) threads: PPO update (fp32) with torch's default threads against 1 thread
+    and against ``OMP_WAIT_POLICY=PASSIVE``, each in a fresh process (OpenMP
+    reads the policy once, when torch loads it), processes alternated.
+
+Runs unchanged on CUDA (``--device auto`` picks it). Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
+
+from rich.console import Console  # noqa: E402
+from rich.table import Table  # noqa: E402
+
+from drivefx_core import bench, policy_kwargs  # noqa: E402
+from drivefx_core.speed import (  # noqa: E402
+    interleaved,
+    machine_info,
+    resolve_device,
+    resolve_speed,
+    speed_kwargs,
+)
+
+#: Process environments of the fresh-process comparisons: SB3 as it comes, and drivefx's
+#: thread setting (OpenMP threads sleep instead of spinning while they wait).
+DEFAULT_ENV = {"OMP_WAIT_POLICY": None}
+FAST_ENV = {"OMP_WAIT_POLICY": "PASSIVE"}
+SPEED_EXTRACTORS = ("sam_msnet", "nature_cnn", "resnet18", "squeezenet1_1", "mobilenet_v3_small")
+PAPER_EXTRACTORS = ("sam_msnet", "mobilenet_v3_small", "squeezenet1_1", "resnet18")
+console = Console(stderr=True)
+
+
+def log(msg: str) -> None:
+    console.print(f"[dim]{time.strftime('%H:%M:%S')} {msg}[/dim]")
+
+
+def med(xs: list[float]) -> float:
+    return float(statistics.median(xs))
+
+
+def load() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+# -- (a) harness overhead -----------------------------------------------------------------
+
+
+def harness_overhead(extractor: str, steps: int, n_steps: int, repeats: int, device: str,
+                     env_config: dict[str, Any]) -> dict[str, Any]:
+    """run_trial's training time against a bare SB3 learn() doing the same computation."""
+    from drivefx_core.config import Config
+
+    try:
+        from drivefx_core.trial import make_trial_spec, run_trial, train_env_seed
+    except ImportError as exc:  # the harness is not there yet
+        return {"skipped": f"drivefx_core.trial not importable: {exc}"}
+    from stable_baselines3 import PPO
+
+    from drivefx_core.scenarios import make_vec_env
+
+    cfg = Config.from_dict({
+        "env": {"scenario": "paper", "config": env_config},
+        "ppo": {"n_steps": n_steps, "device": device},
+        "train": {"steps": steps, "n_envs": 1, "progress": False},
+        "eval": {"episodes": 1, "freq": 0},
+    })
+    seed = 0
+
+    def drivefx_run() -> dict[str, float]:
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            res = run_trial(make_trial_spec(extractor, seed, Path(tmp) / "trial", cfg))
+            wall = time.perf_counter() - t0
+            if res.state != "done":
+                raise RuntimeError(f"run_trial failed: {res.error}")
+            ev = json.loads((Path(tmp) / "trial" / "evaluation.json").read_text())
+        return {"train": float(res.train_seconds), "wall_minus_eval": wall - float(ev["eval_seconds"])}
+
+    def bare_run() -> dict[str, float]:
+        t0 = time.perf_counter()
+        venv = make_vec_env("paper", 1, seed=train_env_seed(seed), config=env_config)
+        model = PPO("CnnPolicy", venv, seed=seed, verbose=0,
+                    policy_kwargs=policy_kwargs(extractor, net_arch=cfg.net_arch()), **cfg.ppo_kwargs())
+        venv.seed(train_env_seed(seed))
+        t1 = time.perf_counter()
+        model.learn(total_timesteps=steps)
+        t2 = time.perf_counter()
+        venv.close()
+        return {"train": t2 - t1, "wall_minus_eval": t2 - t0}
+
+    runs: dict[str, list[dict[str, float]]] = {"drivefx": [], "bare": []}
+    drivefx_run()  # warm-up (imports, oneDNN primitives, highway-env caches)
+    for r in range(repeats):
+        for name in (("drivefx", "bare") if r % 2 == 0 else ("bare", "drivefx")):
+            log(f"(a) harness {name} rep {r + 1}/{repeats}")
+            runs[name].append(drivefx_run() if name == "drivefx" else bare_run())
+    out: dict[str, Any] = {"extractor": extractor, "steps": steps, "n_steps": n_steps,
+                           "env_config": env_config, "runs": runs}
+    for key in ("train", "wall_minus_eval"):
+        d = med([x[key] for x in runs["drivefx"]])
+        b = med([x[key] for x in runs["bare"]])
+        out[f"{key}_seconds"] = {"drivefx": round(d, 3), "bare": round(b, 3)}
+        out[f"{key}_overhead"] = round(d / b - 1, 4)
+    return out
+
+
+def extractor_overhead(obs_shape, samples: int, repeats: int, device: str) -> dict[str, Any]:
+    """PPO update with drivefx's nature_cnn against SB3's NatureCNN (same net_arch)."""
+    from stable_baselines3.common.torch_layers import NatureCNN
+
+    net_arch = {"pi": [64, 64], "vf": [64, 64]}
+    fns = {
+        "drivefx": bench.ppo_update_fn(obs_shape, policy_kwargs("nature_cnn", net_arch=net_arch),
+                                       samples=samples, device=device)[0],
+        "bare_sb3": bench.ppo_update_fn(obs_shape, {"features_extractor_class": NatureCNN,
+                                                    "features_extractor_kwargs": {"features_dim": 256},
+                                                    "net_arch": net_arch},
+                                        samples=samples, device=device)[0],
+    }
+    times = interleaved(fns, repeats, device, warmup=1)
+    d, b = med(times["drivefx"]), med(times["bare_sb3"])
+    return {"samples": samples, "seconds": times, "drivefx_obs_per_s": round(samples / d, 2),
+            "bare_obs_per_s": round(samples / b, 2), "overhead": round(d / b - 1, 4)}
+
+
+# -- (b) speed options on vs off ------------------------------------------------------------
+
+
+def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, recalibrate: bool,
+                 compile_too: bool, sub_repeats: int) -> list[dict[str, Any]]:
+    rows = []
+    for name in names:
+        log(f"(b) calibrating {name}")
+        s = resolve_speed(name, obs_shape, "auto", "auto", device, recalibrate=recalibrate)
+        fns = {
+            "off": bench.ppo_update_fn(obs_shape, policy_kwargs(name), samples=samples, device=device)[0],
+            "on": bench.ppo_update_fn(obs_shape, policy_kwargs(name, **speed_kwargs(s)),
+                                      samples=samples, device=device)[0],
+        }
+        if compile_too:
+            fns["on+compile"] = bench.ppo_update_fn(
+                obs_shape, policy_kwargs(name, **{**speed_kwargs(s), "compile": True}),
+                samples=samples, device=device)[0]
+        log(f"(b) PPO update {name}: off vs {s['label']}")
+        times = interleaved(fns, repeats, device, warmup=1)
+        row = {"extractor": name, "settings": s["label"], "source": s["source"],
+               "calibration_obs_per_s": (s["calibration"] or {}).get("obs_per_s"),
+               "samples": samples, "seconds": times}
+        for k, v in times.items():
+            row[f"{k}_obs_per_s"] = round(samples / med(v), 2)
+        row["ratio"] = round(med(times["off"]) / med(times["on"]), 3)
+        if compile_too:
+            row["ratio_compile"] = round(med(times["off"]) / med(times["on+compile"]), 3)
+        if sub_repeats:
+            # every speed option, the thread setting included, which OpenMP reads at process start:
+            # SB3 defaults and drivefx's options each in fresh processes, alternated
+            sub: dict[str, list[float]] = {"defaults": [], "all": []}
+            for r in range(sub_repeats):
+                for k in (("defaults", "all") if r % 2 == 0 else ("all", "defaults")):
+                    log(f"(b) PPO update {name} fresh process {k} rep {r + 1}/{sub_repeats}")
+                    res = bench.update_in_subprocess(
+                        name, obs_shape, samples=samples, repeats=2, device=device,
+                        speed=s if k == "all" else None, env=FAST_ENV if k == "all" else DEFAULT_ENV)
+                    sub[k].append(med(res["seconds"]))
+            row["fresh_process_seconds"] = sub
+            row["defaults_obs_per_s"] = round(samples / med(sub["defaults"]), 2)
+            row["all_obs_per_s"] = round(samples / med(sub["all"]), 2)
+            row["ratio_all"] = round(med(sub["defaults"]) / med(sub["all"]), 3)
+        rows.append(row)
+    return rows
+
+
+# -- (c) env -------------------------------------------------------------------------------
+
+
+def env_ratio(n_envs: int, steps: int, repeats: int) -> dict[str, Any]:
+    venvs = {"drivefx": bench.make_bench_vec_env("paper", n_envs, 0),
+             "stock": bench.make_bench_vec_env("paper", n_envs, 0, stock=True)}
+    try:
+        fns = {}
+        for k, v in venvs.items():
+            v.reset()
+            fns[k] = bench.env_step_fn(v, steps, seed=1)
+        times = interleaved(fns, repeats, "cpu", warmup=1)
+    finally:
+        for v in venvs.values():
+            v.close()
+    sps = {k: round(steps * n_envs / med(v), 2) for k, v in times.items()}
+    return {"n_envs": n_envs, "steps_per_env": steps, "seconds": times,
+            "drivefx_steps_per_s": sps["drivefx"], "stock_steps_per_s": sps["stock"],
+            "ratio": round(sps["drivefx"] / sps["stock"], 3)}
+
+
+# -- (d) end to end ----------------------------------------------------------------------------
+
+
+def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str) -> dict[str, Any]:
+    rows = []
+    for i, name in enumerate(names):
+        s = resolve_speed(name, obs_shape, "auto", "auto", device)  # cached by (b)
+        runs = {}
+        order = ("defaults", "speed") if i % 2 == 0 else ("speed", "defaults")
+        for which in order:
+            log(f"(d) PPO.learn {name} {which}")
+            if which == "defaults":
+                runs[which] = bench.ppo_in_subprocess(name, "paper", n_envs=1, rollout=rollout,
+                                                      device=device, env=DEFAULT_ENV)
+            else:
+                runs[which] = bench.ppo_in_subprocess(name, "paper", n_envs=n_envs_fast, rollout=rollout,
+                                                      device=device, speed=s, env=FAST_ENV)
+        rows.append({"extractor": name, "settings": s["label"], **runs,
+                     "ratio": round(runs["speed"]["steps_per_s"] / runs["defaults"]["steps_per_s"], 3)})
+    tot = {k: (sum(r[k]["timed_steps"] for r in rows), sum(r[k]["seconds"] for r in rows))
+           for k in ("defaults", "speed")}
+    sps = {k: round(n / t, 3) for k, (n, t) in tot.items()}
+    return {"rollout": rollout, "n_envs_fast": n_envs_fast, "rows": rows,
+            "compare_steps_per_s": sps, "ratio": round(sps["speed"] / sps["defaults"], 3)}
+
+
+# -- (e) threads -------------------------------------------------------------------------------
+
+
+def thread_settings(names, obs_shape, samples: int, repeats: int, device: str) -> list[dict[str, Any]]:
+    """OpenMP wait policy and torch threads, each variant in a fresh process (read at start-up)."""
+    variants = {
+        "default": ({}, None),
+        "1 thread": ({}, 1),
+        "OMP_WAIT_POLICY=PASSIVE": ({"OMP_WAIT_POLICY": "PASSIVE"}, None),
+    }
+    rows = []
+    for name in names:
+        times: dict[str, list[float]] = {k: [] for k in variants}
+        for r in range(repeats):
+            order = list(variants) if r % 2 == 0 else list(reversed(list(variants)))
+            for k in order:
+                log(f"(e) {name} {k} rep {r + 1}/{repeats}")
+                env, n = variants[k]
+                res = bench.update_in_subprocess(name, obs_shape, samples=samples, repeats=2, device=device,
+                                                 env=env, threads=n)
+                times[k].append(med(res["seconds"]))
+        base = med(times["default"])
+        rows.append({"extractor": name, "samples": samples, "seconds": times,
+                     **{f"{k} obs/s": round(samples / med(v), 2) for k, v in times.items()},
+                     **{f"{k} ratio": round(base / med(v), 3) for k, v in times.items()}})
+    return rows
+
+
+# -- report ------------------------------------------------------------------------------------
+
+
+def pct(x: float) -> str:
+    return f"{100 * x:+.1f}%"
+
+
+def table(result: dict[str, Any]) -> Table:
+    t = Table(title="drivefx speed ratios (one run; medians of interleaved repetitions)")
+    for col in ("section", "what", "baseline", "drivefx", "ratio", "target", "met"):
+        t.add_column(col, justify="right" if col in ("baseline", "drivefx", "ratio") else "left")
+    a = result.get("harness")
+    if a and "skipped" not in a:
+        t.add_row("(a)", f"run_trial vs bare SB3 learn, {a['extractor']}, train s",
+                  f"{a['train_seconds']['bare']:.2f}", f"{a['train_seconds']['drivefx']:.2f}",
+                  pct(a["train_overhead"]), "<= +3%", "yes" if a["train_overhead"] <= 0.03 else "NO")
+        t.add_row("(a)", "  same, wall incl. setup (final eval excluded), s",
+                  f"{a['wall_minus_eval_seconds']['bare']:.2f}", f"{a['wall_minus_eval_seconds']['drivefx']:.2f}",
+                  pct(a["wall_minus_eval_overhead"]), "", "")
+    elif a:
+        t.add_row("(a)", "run_trial vs bare SB3", "-", "-", "-", "<= +3%", a["skipped"])
+    e = result.get("extractor_overhead")
+    if e:
+        t.add_row("(a)", "PPO update: DrivefxExtractor nature_cnn vs SB3 NatureCNN, obs/s",
+                  f"{e['bare_obs_per_s']:.1f}", f"{e['drivefx_obs_per_s']:.1f}", pct(e["overhead"]) + " time",
+                  "<= +3%", "yes" if e["overhead"] <= 0.03 else "NO")
+    for r in result.get("speed", []):
+        target = r["extractor"] in ("sam_msnet", "nature_cnn", "resnet18", "squeezenet1_1")
+        t.add_row("(b)", f"PPO update {r['extractor']}: fp32 vs {r['settings']}, obs/s",
+                  f"{r['off_obs_per_s']:.1f}", f"{r['on_obs_per_s']:.1f}", f"{r['ratio']:.2f}x",
+                  ">= 2x" if target else "-", ("yes" if r["ratio"] >= 2 else "NO") if target else "")
+        if "ratio_all" in r:
+            t.add_row("(b)", f"  fresh processes: SB3 defaults vs {r['settings']} + OMP_WAIT_POLICY=PASSIVE",
+                      f"{r['defaults_obs_per_s']:.1f}", f"{r['all_obs_per_s']:.1f}", f"{r['ratio_all']:.2f}x",
+                      ">= 2x" if target else "-", ("yes" if r["ratio_all"] >= 2 else "NO") if target else "")
+        if "ratio_compile" in r:
+            t.add_row("(b)", "  + torch.compile, obs/s", f"{r['off_obs_per_s']:.1f}",
+                      f"{r['on+compile_obs_per_s']:.1f}", f"{r['ratio_compile']:.2f}x", "", "")
+    for r in result.get("env", []):
+        t.add_row("(c)", f"env steps/s paper vs stock racetrack-v1, {r['n_envs']} env(s)",
+                  f"{r['stock_steps_per_s']:.1f}", f"{r['drivefx_steps_per_s']:.1f}", f"{r['ratio']:.2f}x", "-", "")
+    for r in result.get("threads", []):
+        for k in ("1 thread", "OMP_WAIT_POLICY=PASSIVE"):
+            t.add_row("(e)", f"PPO update {r['extractor']} fp32: torch defaults vs {k}, obs/s",
+                      f"{r['default obs/s']:.1f}", f"{r[k + ' obs/s']:.1f}", f"{r[k + ' ratio']:.2f}x", "-", "")
+    d = result.get("end_to_end")
+    if d:
+        for r in d["rows"]:
+            t.add_row("(d)", f"PPO.learn {r['extractor']}: 1 env fp32 vs {r['speed']['n_envs']} envs "
+                      f"{r['settings']} + PASSIVE, steps/s", f"{r['defaults']['steps_per_s']:.2f}",
+                      f"{r['speed']['steps_per_s']:.2f}", f"{r['ratio']:.2f}x", "", "")
+        t.add_row("(d)", "paper compare (4 extractors), total steps/s",
+                  f"{d['compare_steps_per_s']['defaults']:.2f}", f"{d['compare_steps_per_s']['speed']:.2f}",
+                  f"{d['ratio']:.2f}x", ">= 2x", "yes" if d["ratio"] >= 2 else "NO")
+    return t
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="auto")
+    p.add_argument("--quick", action="store_true", help="fewer repetitions and samples (~4 min on 2 cores)")
+    p.add_argument("--repeats", type=int, default=None, help="timed repetitions (default 3; 2 quick)")
+    p.add_argument("--use-cache", action="store_true",
+                   help="reuse cached 'auto' decisions instead of calibrating again in this run")
+    p.add_argument("--compile", action="store_true", help="also time the speed options + torch.compile in (b)")
+    p.add_argument("--sections", default="abcde", help="which sections to run (default abcde)")
+    p.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_ratios.json"))
+    args = p.parse_args(argv)
+
+    dev = resolve_device(args.device)
+    device = dev.type if dev.index is None else str(dev)
+    repeats = args.repeats or (2 if args.quick else 3)
+    samples = 128 if args.quick else 192
+    obs_shape = bench.scenario_obs_shape("paper")
+    cores = os.cpu_count() or 1
+    result: dict[str, Any] = {
+        "command": " ".join([Path(sys.executable).name, *sys.argv]),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "machine": {**machine_info(dev), "platform": platform.platform(), "python": platform.python_version()},
+        "load_average_start": load(),
+        "repeats": repeats,
+        "obs_shape": list(obs_shape),
+    }
+    t0 = time.perf_counter()
+    if "a" in args.sections:
+        log("(a) harness overhead")
+        result["harness"] = harness_overhead("nature_cnn", 256 if args.quick else 512, 128, repeats, device,
+                                             {"duration": 40})
+        result["extractor_overhead"] = extractor_overhead(obs_shape, samples, repeats + 2, device)
+    if "b" in args.sections:
+        result["speed"] = speed_ratios(SPEED_EXTRACTORS, obs_shape, samples, repeats, device,
+                                       recalibrate=not args.use_cache, compile_too=args.compile,
+                                       sub_repeats=0 if dev.type == "cuda" else max(2, repeats - 1))
+    if "c" in args.sections:
+        result["env"] = []
+        for n in sorted({1, cores}):
+            log(f"(c) env paper vs stock, {n} env(s)")
+            result["env"].append(env_ratio(n, 100 if args.quick else 200, repeats))
+    if "d" in args.sections:
+        result["end_to_end"] = end_to_end(PAPER_EXTRACTORS, obs_shape, 64 if args.quick else 128, cores, device)
+    if "e" in args.sections:
+        result["threads"] = thread_settings(("nature_cnn", "squeezenet1_1"), obs_shape, samples, repeats, device)
+    result["seconds"] = round(time.perf_counter() - t0, 1)
+    result["load_average_end"] = load()
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+    Console(width=160).print(table(result))
+    m = result["machine"]
+    print(f"device {m['device']} ({m['device_name']}), torch {m['torch']}, {m['threads']} threads, "
+          f"load average {result['load_average_start']} -> {result['load_average_end']}, "
+          f"{result['seconds']:.0f} s; JSON: {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

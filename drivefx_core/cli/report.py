@@ -1,0 +1,49 @@
+"""``drivefx report STUDY``: figures, statistics and a self-contained HTML page of a study."""
+
+from __future__ import annotations
+
+import click
+
+from drivefx_core.errors import ConfigError
+
+
+def _positive(value: str | None, what: str) -> int | None:
+    if value is None:
+        return None
+    try:
+        n = int(str(value).replace("_", ""))
+    except ValueError:
+        raise ConfigError(f"{what} must be a positive integer, got {value!r}.") from None
+    if n < 1:
+        raise ConfigError(f"{what} must be a positive integer, got {value!r}.")
+    return n
+
+
+@click.command("report")
+@click.argument("study")
+@click.option("--out", metavar="DIR", help="Report folder (default STUDY/report).")
+@click.option("--no-media", is_flag=True, default=False,
+              help="Skip the attention maps and episode animations (no model is replayed).")
+@click.option("--reps", metavar="N", help="Bootstrap resamples per confidence interval (default 2000).")
+def report_command(study, out, no_media, reps):
+    """Write the report of the study folder STUDY (the --out of a drivefx compare).
+
+    Learning curves (paper Fig. 6/7), survival time per seed (Fig. 8), mean / median /
+    IQM with stratified-bootstrap 95% CIs, probability of improvement, parameters,
+    FLOPs and latency, spatial-attention maps and one evaluation episode per extractor
+    as a GIF, in STUDY/report/index.html (self-contained), report.md and report.json.
+    Failed or missing trials are listed, not fatal.
+    """
+    from drivefx_core.report import build_report
+    from drivefx_core.report.stats import DEFAULT_REPS
+
+    n = _positive(reps, "--reps") or DEFAULT_REPS
+    rep = build_report(study, out, media=not no_media, reps=n,
+                       log=lambda msg: click.echo(f"  {msg}", err=True))
+    for w in rep.warnings:
+        click.echo(f"Warning: {w}")
+    click.echo(f"Report: {rep.html} (also report.md, report.json and {len(rep.files) - 3} figure file(s) "
+               f"in {rep.out})")
+
+
+__all__ = ["report_command"]

@@ -1,0 +1,307 @@
+"""``build_report``: every figure, table and number of a study, in ``STUDY/report/``.
+
+Files written (``docs/reports.md``)::
+
+    report/index.html            one self-contained page (images and GIFs embedded as base64)
+    report/report.md             the same in Markdown, linking the PNG/GIF files beside it
+    report/report.json           every number shown, the figures' contents, warnings, missing trials
+    report/learning_curves.png   return vs environment steps, one line per arm (Fig. 6/7)
+    report/scores.png            survival time and return per seed, per arm (Fig. 8)
+    report/attention_<arm>.png   SAM maps over observations (arms with SpatialAttention)
+    report/episode_<arm>.gif     one evaluation episode of the arm's trained model
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import statistics
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivefx_core.provenance import atomic_write_json, now_iso
+from drivefx_core.report.data import ArmData, StudyData, TrialData, load_study
+from drivefx_core.report.stats import DEFAULT_REPS, METRICS, MetricStats, metric_stats
+
+REPORT_DIR = "report"
+REPORT_FORMAT = 1
+MIN_SEEDS = 3
+
+
+@dataclass
+class Report:
+    """What :func:`build_report` wrote: the folder, its files, the warnings, ``report.json``'s dict."""
+
+    out: Path
+    files: list[Path]
+    warnings: list[str]
+    data: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def html(self) -> Path:
+        return self.out / "index.html"
+
+
+def _trial_record(t: TrialData) -> dict[str, Any]:
+    rec: dict[str, Any] = {"label": t.label, "extractor": t.extractor, "seed": t.seed, "state": t.state,
+                           "reason": t.reason, "folder": t.rel_folder}
+    if t.done:
+        eps = t.episodes
+        rec.update(
+            episodes=len(eps),
+            eval_seeds=[int(e["seed"]) for e in eps],
+            mean_return=statistics.fmean(float(e["episode_return"]) for e in eps),
+            mean_survival_s=statistics.fmean(float(e["survival_s"]) for e in eps),
+            crash_rate=statistics.fmean(float(bool(e.get("crashed"))) for e in eps),
+            off_road_rate=statistics.fmean(float(bool(e.get("off_road"))) for e in eps),
+            train_seconds=t.status.get("train_seconds"),
+            timesteps=t.status.get("timesteps"),
+        )
+    return rec
+
+
+def _warnings(study: StudyData, stats: dict[str, MetricStats]) -> list[str]:
+    out = []
+    few = [(a.label, len(a.done)) for a in study.arms if 0 < len(a.done) < MIN_SEEDS]
+    if few:
+        lst = ", ".join(f"{label} {n}" for label, n in few)
+        out.append(
+            f"Fewer than {MIN_SEEDS} seeds: finished seeds per extractor: {lst}. Confidence intervals "
+            f"from so few seeds are unreliable (with 2 seeds the bootstrap interval is just the range "
+            f"of the 2 values); run at least {MIN_SEEDS} seeds (compare --seeds) before drawing conclusions."
+        )
+    empty = [a.label for a in study.arms if not a.done]
+    if empty:
+        out.append(f"No finished seed at all for: {', '.join(empty)}; these extractors have no scores.")
+    missing = study.missing
+    if missing:
+        lst = "; ".join(f"{t.label} seed {t.seed} ({t.state}: {t.reason})" for t in missing)
+        out.append(f"{len(missing)} trial(s) failed or missing, left out of every number: {lst}.")
+    for metric, (_, what) in METRICS.items():
+        ms = stats[metric]
+        pairs: dict[tuple[str, str], list[str]] = {}
+        for statistic in ("mean", "iqm"):
+            for p in ms.overlaps.get(statistic, []):
+                pairs.setdefault(p, []).append("IQM" if statistic == "iqm" else statistic)
+        if pairs:
+            lst = "; ".join(f"{x} vs {y} ({', '.join(s)})" for (x, y), s in pairs.items())
+            out.append(f"The 95% confidence intervals of the {what} overlap for {lst}: "
+                       "the data do not establish which of these is better.")
+    diff = {k: v for k, v in study.versions().items() if len(v) > 1}
+    if diff:
+        lst = "; ".join(f"{k}: {', '.join(v)}" for k, v in diff.items())
+        out.append(f"Trials ran with different versions ({lst}); results may not be comparable.")
+    return out
+
+
+def _first_model_trial(arm: ArmData) -> TrialData | None:
+    for t in arm.done:
+        if t.model_path is not None:
+            return t
+    return None
+
+
+def _media(study: StudyData, out: Path, log: Callable[[str], None]) -> tuple[dict[str, Any], list[str], list[Path], dict[str, Any]]:
+    """Per arm: one evaluation episode as a GIF and, with SAM, an attention figure."""
+    from drivefx_core.report.animation import load_model, play_episode, write_gif
+    from drivefx_core.report.attention import attention_figure, pick_frames
+    from drivefx_core.report.figures import save
+
+    media: dict[str, Any] = {}
+    warnings: list[str] = []
+    files: list[Path] = []
+    figures: dict[str, Any] = {}
+    for arm in study.arms:
+        t = _first_model_trial(arm)
+        if t is None:
+            media[arm.label] = {"error": "no finished trial with a model.zip"}
+            warnings.append(f"No animation or attention map for {arm.label}: no finished trial has a model.zip.")
+            continue
+        try:
+            log(f"replaying an evaluation episode of {arm.label} (seed {t.seed})")
+            cfg = (t.config or {}).get("config") or study.config
+            ev = t.evaluation or {}
+            ep_seed = int(ev.get("seeds", [cfg.get("eval", {}).get("first_seed", 1_000_000)])[0])
+            deterministic = bool(ev.get("deterministic", cfg.get("eval", {}).get("deterministic", True)))
+            model = load_model(t.model_path)
+            ep = play_episode(model, cfg, ep_seed, deterministic)
+            rec: dict[str, Any] = {
+                "trial": t.rel_folder, "model_seed": t.seed, "episode_seed": ep_seed,
+                "deterministic": deterministic, "steps": ep.steps, "return": ep.episode_return,
+                "survival_s": ep.survival_s, "termination_reason": ep.termination_reason,
+                "sam_layers": ep.sam_names,
+            }
+            recorded = next((e for e in t.episodes if int(e.get("seed", -1)) == ep_seed), None)
+            if recorded is not None:
+                rec["evaluation_steps"] = int(recorded["steps"])
+                rec["evaluation_return"] = float(recorded["episode_return"])
+                rec["matches_evaluation"] = (int(recorded["steps"]) == ep.steps and math.isclose(
+                    float(recorded["episode_return"]), ep.episode_return, rel_tol=1e-6, abs_tol=1e-6))
+                if not rec["matches_evaluation"]:
+                    warnings.append(
+                        f"The replayed episode of {arm.label} (seed {t.seed}, race {ep_seed}) ran "
+                        f"{ep.steps} steps, return {ep.episode_return:.3f}; evaluation.json recorded "
+                        f"{recorded['steps']} steps, return {float(recorded['episode_return']):.3f}."
+                    )
+            gif = out / f"episode_{arm.folder}.gif"
+            rec["gif"] = write_gif(ep, gif, arm.label)
+            files.append(gif)
+            if ep.sam_names and ep.frames:
+                idx = pick_frames(len(ep.frames), 3)
+                fig, meta = attention_figure(
+                    arm.label, [ep.frames[i] for i in idx], [ep.attention[i] for i in idx], ep.sam_names,
+                    [ep.times_s()[i] for i in idx],
+                    subtitle=f" (trial seed {t.seed}, evaluation race {ep_seed})",
+                )
+                png = out / f"attention_{arm.folder}.png"
+                save(fig, png)
+                meta["file"] = png.name
+                figures[f"attention:{arm.label}"] = meta
+                rec["attention"] = png.name
+                files.append(png)
+            media[arm.label] = rec
+        except Exception as exc:
+            first = (str(exc).strip().splitlines() or [""])[0]
+            media[arm.label] = {"error": f"{type(exc).__name__}: {first}", "trial": t.rel_folder}
+            warnings.append(f"No animation or attention map for {arm.label}: {type(exc).__name__}: {first}")
+    return media, warnings, files, figures
+
+
+def default_report_dir(study: str | os.PathLike) -> Path:
+    return Path(study).expanduser() / REPORT_DIR
+
+
+def build_report(
+    study: str | os.PathLike,
+    out: str | os.PathLike | None = None,
+    *,
+    media: bool = True,
+    reps: int = DEFAULT_REPS,
+    latency_reps: int | None = None,
+    seed: int = 0,
+    log: Callable[[str], None] | None = None,
+) -> Report:
+    """Write the report of the study folder ``study`` into ``out`` (default ``STUDY/report``).
+
+    :param media: replay one evaluation episode per arm for the GIFs and attention maps
+        (loads each arm's first finished ``model.zip``).
+    :param reps: bootstrap resamples for every confidence interval.
+    :param latency_reps: timed batch-1 forwards per extractor (median reported).
+    :param seed: seed of the bootstrap resampling.
+    Raises ``ConfigError`` when ``study`` is not a study folder; a failed or missing
+    trial is reported, never raised.
+    """
+    from drivefx_core.errors import ConfigError
+    from drivefx_core.report.cost import DEFAULT_LATENCY_REPS, arm_costs
+    from drivefx_core.report.document import write_documents
+    from drivefx_core.report.figures import learning_curves_figure, save, scores_figure
+    from drivefx_core.study import check_out_dir
+
+    say = log or (lambda _msg: None)
+    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
+        raise ConfigError(f"reps must be a positive integer, got {reps!r}.")
+    data = load_study(study)
+    out_p = Path(out).expanduser() if out is not None else data.path / REPORT_DIR
+    check_out_dir(out_p, what="report folder")
+    files: list[Path] = []
+
+    say("statistics (stratified bootstrap)")
+    stats = metric_stats(data.arms, reps=reps, seed=seed)
+    warnings = _warnings(data, stats)
+
+    say("cost of each extractor")
+    costs = arm_costs(data, DEFAULT_LATENCY_REPS if latency_reps is None else latency_reps)
+    for label, c in costs.items():
+        if "error" in c:
+            warnings.append(f"No cost for {label}: {c['error']}")
+
+    say("figures")
+    figures: dict[str, Any] = {}
+    fig, meta = learning_curves_figure(data.arms, reps=reps)
+    save(fig, out_p / "learning_curves.png")
+    figures["learning_curves"] = {**meta, "file": "learning_curves.png"}
+    fig, meta = scores_figure(data.arms, stats)
+    save(fig, out_p / "scores.png")
+    figures["scores"] = {**meta, "file": "scores.png"}
+    files += [out_p / "learning_curves.png", out_p / "scores.png"]
+
+    media_rec: dict[str, Any] = {}
+    if media:
+        media_rec, media_warn, media_files, media_figs = _media(data, out_p, say)
+        warnings += media_warn
+        files += media_files
+        figures.update(media_figs)
+
+    ev = data.eval_settings
+    record: dict[str, Any] = {
+        "format": REPORT_FORMAT,
+        "created": now_iso(),
+        "study": str(data.path),
+        "scenario": data.scenario,
+        "steps": data.steps,
+        "seeds": data.seeds,
+        "evaluation": {**ev, "seeds": _eval_seeds(data)},
+        "arms": [
+            {"label": a.label, "extractor": a.extractor, "pretrained": a.pretrained, "folder": a.folder,
+             "seeds_done": [t.seed for t in a.done], "seeds_total": len(a.trials)}
+            for a in data.arms
+        ],
+        "versions": data.versions(),
+        "statistics": {
+            "per_seed_score": "mean over the trial's final evaluation episodes (evaluation.json per_episode)",
+            "aggregates": "over per-seed scores: mean (rliable.metrics.aggregate_mean), median "
+                          "(numpy.median over seeds), IQM (rliable.metrics.aggregate_iqm)",
+            "ci": f"{int(100 * 0.95)}% percentile stratified bootstrap over seeds "
+                  "(rliable.library.get_interval_estimates)",
+            "probability_of_improvement": "rliable.metrics.probability_of_improvement, bootstrap CI",
+            "reps": reps,
+            "bootstrap_seed": seed,
+        },
+        "metrics": {k: v.to_dict() for k, v in stats.items()},
+        "trials": [_trial_record(t) for t in data.trials],
+        "missing": [{"label": t.label, "seed": t.seed, "state": t.state, "reason": t.reason,
+                     "folder": t.rel_folder} for t in data.missing],
+        "cost": costs,
+        "figures": figures,
+        "media": media_rec if media else "skipped (--no-media)",
+        "warnings": warnings,
+        "notices": list(data.record.get("notices", [])),
+        "commands": data.record.get("commands", []),
+    }
+    say("documents")
+    files += write_documents(record, out_p)
+    atomic_write_json(out_p / "report.json", record)
+    files.append(out_p / "report.json")
+    return Report(out=out_p, files=files, warnings=warnings, data=record)
+
+
+def _eval_seeds(data: StudyData) -> list[int]:
+    for t in data.trials:
+        if t.done:
+            return [int(e["seed"]) for e in t.episodes]
+    seeds = (data.config.get("eval") or {})
+    n, first = seeds.get("episodes"), seeds.get("first_seed")
+    return [int(first) + i for i in range(int(n))] if n and first is not None else []
+
+
+def report_after_compare(study: str | os.PathLike, echo: Callable[[str], None] | None = None) -> Report | None:
+    """The report at the end of ``drivefx compare``: never raises (a warning line instead)."""
+    import click
+
+    say = echo or (lambda msg: click.echo(msg, err=True))
+    try:
+        rep = build_report(study)
+    except KeyboardInterrupt:
+        raise
+    except Exception as exc:
+        first = (str(exc).strip().splitlines() or [""])[0]
+        say(f"Warning: the report could not be written ({type(exc).__name__}: {first}); "
+            f"the study is fine: retry with `drivefx report {study}`.")
+        return None
+    click.echo(f"Report: {rep.html}")
+    return rep
+
+
+__all__ = ["REPORT_DIR", "Report", "build_report", "default_report_dir", "report_after_compare"]

@@ -1,0 +1,265 @@
+"""Read a study folder for the report: arms, trials, their evaluations and curves.
+
+Nothing here trains or loads a model. A trial that is missing, unfinished, failed
+or unreadable is kept as a :class:`TrialData` whose ``state`` and ``reason`` say
+why, so the report can name it instead of breaking.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivefx_core.errors import ConfigError
+from drivefx_core.provenance import read_json
+from drivefx_core.trial import (
+    CONFIG_FILE,
+    EVAL_CURVE_FILE,
+    EVALUATION_FILE,
+    MODEL_FILE,
+    PROGRESS_FILE,
+    STATUS_FILE,
+    VERSIONS_FILE,
+)
+
+STUDY_FILE = "study.json"
+STEP_KEY = "time/total_timesteps"
+TRAIN_RETURN_KEY = "rollout/ep_rew_mean"
+
+#: version keys shown in the report (versions.json of every trial)
+VERSION_KEYS = ("python", "torch", "torchvision", "stable_baselines3", "highway_env", "gymnasium",
+                "numpy", "drivefx", "timm", "cuda")
+
+
+@dataclass
+class TrialData:
+    """One (arm, seed) trial as found on disk.
+
+    ``state``: ``done`` (status done and a readable ``evaluation.json`` with episodes),
+    ``failed``, ``running`` (unfinished: running now or killed), ``incomplete`` (status
+    says done but the evaluation is missing or unreadable) or ``missing`` (no status).
+    """
+
+    label: str
+    extractor: str
+    seed: int
+    folder: Path
+    rel_folder: str
+    state: str
+    reason: str | None = None
+    status: dict[str, Any] = field(default_factory=dict)
+    config: dict[str, Any] | None = None
+    versions: dict[str, Any] | None = None
+    evaluation: dict[str, Any] | None = None
+    train_curve: list[tuple[float, float]] = field(default_factory=list)  # (steps, return)
+    eval_curve: list[tuple[float, float, float]] = field(default_factory=list)  # (steps, return, survival)
+
+    @property
+    def done(self) -> bool:
+        return self.state == "done"
+
+    @property
+    def episodes(self) -> list[dict[str, Any]]:
+        return list((self.evaluation or {}).get("per_episode") or [])
+
+    @property
+    def model_path(self) -> Path | None:
+        p = self.folder / MODEL_FILE
+        return p if p.is_file() else None
+
+
+@dataclass
+class ArmData:
+    """One arm (a summary row): an extractor, from scratch or pretrained, and its trials."""
+
+    label: str
+    extractor: str
+    pretrained: bool
+    folder: str
+    trials: list[TrialData] = field(default_factory=list)
+
+    @property
+    def done(self) -> list[TrialData]:
+        return [t for t in self.trials if t.done]
+
+    @property
+    def not_done(self) -> list[TrialData]:
+        return [t for t in self.trials if not t.done]
+
+    def extractor_kwargs(self, study_config: dict[str, Any] | None = None) -> dict[str, Any]:
+        """The extractor options the arm trained with (a trial's config.json, else the study's)."""
+        for t in self.trials:
+            if t.config and isinstance(t.config.get("extractor_kwargs"), dict):
+                return dict(t.config["extractor_kwargs"])
+        if study_config:
+            from drivefx_core.config import Config
+
+            cfg = Config.from_dict(study_config)
+            return cfg.extractor_kwargs(self.extractor, pretrained=True if self.pretrained else None)
+        return {}
+
+
+@dataclass
+class StudyData:
+    path: Path
+    record: dict[str, Any]
+    arms: list[ArmData]
+
+    @property
+    def scenario(self) -> str:
+        return str(self.record.get("scenario", "?"))
+
+    @property
+    def steps(self) -> int:
+        return int(self.record.get("steps", 0) or 0)
+
+    @property
+    def seeds(self) -> list[int]:
+        return [int(s) for s in self.record.get("seeds", [])]
+
+    @property
+    def config(self) -> dict[str, Any]:
+        return dict(self.record.get("config") or {})
+
+    @property
+    def eval_settings(self) -> dict[str, Any]:
+        ev = self.config.get("eval", {})
+        return {
+            "episodes": ev.get("episodes"),
+            "first_seed": ev.get("first_seed"),
+            "deterministic": ev.get("deterministic", True),
+        }
+
+    @property
+    def trials(self) -> list[TrialData]:
+        return [t for a in self.arms for t in a.trials]
+
+    @property
+    def missing(self) -> list[TrialData]:
+        return [t for t in self.trials if not t.done]
+
+    def versions(self) -> dict[str, list[str]]:
+        """Each version key -> the distinct values over the trials (study.json's if none)."""
+        out: dict[str, list[str]] = {}
+        sources = [t.versions for t in self.trials if t.versions] or [self.record.get("versions") or {}]
+        for key in VERSION_KEYS:
+            vals: list[str] = []
+            for v in sources:
+                if key in v:
+                    s = "none" if v[key] is None else str(v[key])
+                    if s not in vals:
+                        vals.append(s)
+            if vals:
+                out[key] = vals
+        return out
+
+
+def _float(x: Any) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        return math.nan
+    return v
+
+
+def read_csv_rows(path: Path) -> list[dict[str, str]]:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError:
+        return []
+    return [r for r in csv.DictReader(io.StringIO(text)) if None not in r]
+
+
+def read_train_curve(folder: Path) -> list[tuple[float, float]]:
+    """``(steps, rollout/ep_rew_mean)`` from SB3's progress.csv (rows without a return skipped)."""
+    out = []
+    for r in read_csv_rows(folder / PROGRESS_FILE):
+        s, v = _float(r.get(STEP_KEY)), _float(r.get(TRAIN_RETURN_KEY))
+        if math.isfinite(s) and math.isfinite(v):
+            out.append((s, v))
+    return sorted(out)
+
+
+def read_eval_curve(folder: Path) -> list[tuple[float, float, float]]:
+    """``(steps, mean_return, mean_survival_s)`` of eval_curve.csv (periodic and final rows)."""
+    out = []
+    for r in read_csv_rows(folder / EVAL_CURVE_FILE):
+        s, ret, surv = _float(r.get("timesteps")), _float(r.get("mean_return")), _float(r.get("mean_survival_s"))
+        if math.isfinite(s) and math.isfinite(ret):
+            out.append((s, ret, surv))
+    return sorted(out)
+
+
+def _load_trial(study_dir: Path, label: str, extractor: str, t: dict[str, Any]) -> TrialData:
+    rel = str(t.get("folder") or f"{label}/seed_{t.get('seed')}")
+    folder = study_dir / rel
+    td = TrialData(label=label, extractor=extractor, seed=int(t.get("seed", -1)), folder=folder,
+                   rel_folder=rel, state="missing")
+    if not folder.is_dir():
+        td.reason = f"trial folder {rel} does not exist (never started)"
+        return td
+    td.status = read_json(folder / STATUS_FILE) or {}
+    td.config = read_json(folder / CONFIG_FILE)
+    td.versions = read_json(folder / VERSIONS_FILE)
+    td.train_curve = read_train_curve(folder)
+    td.eval_curve = read_eval_curve(folder)
+    state = td.status.get("state")
+    if not td.status:
+        td.reason = f"no readable {STATUS_FILE} (never started or deleted)"
+    elif state == "failed":
+        td.state = "failed"
+        td.reason = td.status.get("error") or "failed (no error recorded; see error.txt)"
+    elif state == "done":
+        ev = read_json(folder / EVALUATION_FILE)
+        if not isinstance(ev, dict):
+            td.state = "incomplete"
+            td.reason = f"status is done but {EVALUATION_FILE} is missing or unreadable"
+        elif not ev.get("per_episode"):
+            td.state = "incomplete"
+            td.reason = f"{EVALUATION_FILE} has no per-episode records"
+        else:
+            td.state, td.evaluation = "done", ev
+    else:
+        td.state = "running"
+        phase = td.status.get("phase") or "?"
+        steps = td.status.get("timesteps")
+        td.reason = (f"not finished (state {state or '?'}, phase {phase}, {steps} steps): still running "
+                     "or interrupted; rerun the compare command to resume it")
+    return td
+
+
+def load_study(path: str | os.PathLike) -> StudyData:
+    """Read the study folder ``path``; ``ConfigError`` (one line) if it is not one."""
+    p = Path(path).expanduser()
+    if not p.exists():
+        raise ConfigError(f"study {str(p)!r} does not exist; pass a study folder (it holds {STUDY_FILE}).")
+    if not p.is_dir():
+        raise ConfigError(f"study {str(p)!r} is not a folder; pass a study folder (it holds {STUDY_FILE}).")
+    record = read_json(p / STUDY_FILE)
+    if not isinstance(record, dict):
+        if (p / CONFIG_FILE).is_file():
+            raise ConfigError(
+                f"{str(p)!r} is a trial folder, not a study; pass the study folder above it "
+                f"(the one with {STUDY_FILE})."
+            )
+        what = "unreadable" if (p / STUDY_FILE).exists() else "missing"
+        raise ConfigError(f"{str(p)!r} is not a study folder ({STUDY_FILE} {what}); "
+                          "pass the --out folder of a drivefx compare.")
+    arms = []
+    for a in record.get("arms", []):
+        label = a.get("label") or a.get("extractor", "?")
+        arm = ArmData(label=label, extractor=a.get("extractor", label),
+                      pretrained=bool(a.get("pretrained")), folder=a.get("folder", label))
+        trials = sorted((t for t in record.get("trials", []) if t.get("label") == label),
+                        key=lambda t: int(t.get("seed", 0)))
+        arm.trials = [_load_trial(p, label, arm.extractor, t) for t in trials]
+        arms.append(arm)
+    return StudyData(path=p, record=record, arms=arms)
+
+
+__all__ = ["ArmData", "StudyData", "TrialData", "load_study", "read_eval_curve", "read_train_curve"]

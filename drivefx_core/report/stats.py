@@ -1,0 +1,285 @@
+"""Aggregate scores with stratified-bootstrap confidence intervals (rliable).
+
+What is computed (docs/reports.md says the same):
+
+* **Per-seed score.** For each trial (arm, seed) that finished: the mean over its
+  final evaluation episodes (``evaluation.json`` ``per_episode``: deterministic
+  actions, fixed evaluation seeds) of the episode return, and of the survival
+  time in seconds (``steps / policy_frequency``). One number per seed and metric.
+* **Aggregates per arm** over its per-seed scores, as a ``(seeds x 1 task)``
+  matrix: mean (:func:`rliable.metrics.aggregate_mean`), median over seeds
+  (``numpy.median``: rliable's ``aggregate_median`` is the median over tasks of the
+  per-task means, i.e. the mean again with one task) and interquartile mean (IQM,
+  the 25% trimmed mean of :func:`rliable.metrics.aggregate_iqm`), with 95% percentile confidence intervals
+  from :func:`rliable.library.get_interval_estimates` (a stratified bootstrap over
+  seeds; one scenario is one task). With one seed there is no interval.
+* **Probability of improvement** ``P(X > Y)``: :func:`rliable.metrics.probability_of_improvement`
+  (the Mann-Whitney U statistic over seed pairs, ties counting 1/2, divided by
+  ``n_X * n_Y``) with a 95% CI from the stratified independent bootstrap of
+  ``get_interval_estimates``. ``P(Y > X) = 1 - P(X > Y)`` exactly, so each pair is
+  bootstrapped once and the reverse is its complement.
+* Resamples: ``reps`` (default :data:`DEFAULT_REPS`), drawn from
+  ``numpy.random.RandomState(seed)`` (default 0): the same study gives the same
+  intervals.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import math
+import statistics
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from drivefx_core.report.data import ArmData
+
+DEFAULT_REPS = 2000
+CONFIDENCE = 0.95
+METRICS = {
+    "return": ("episode_return", "episode return"),
+    "survival_s": ("survival_s", "survival time (s)"),
+}
+STATISTICS = ("mean", "median", "iqm")
+
+
+@contextlib.contextmanager
+def _pandas_deprecate_kwarg_compat():
+    """Let arch < 8 import under pandas >= 3.
+
+    rliable (``arch<8``) imports ``arch.bootstrap``, whose package ``__init__`` calls
+    pandas' private ``deprecate_kwarg(old, new)``; pandas 3 made the warning class the
+    first argument, so the import raises ``TypeError``. For the import only, accept the
+    old call form and pass ``FutureWarning`` (what pandas 2 used); restored right after.
+    """
+    try:
+        import pandas.util._decorators as dec
+    except Exception:  # no pandas internals to adapt
+        yield
+        return
+    original = dec.deprecate_kwarg
+
+    @functools.wraps(original)
+    def compat(*args: Any, **kwargs: Any):
+        if args and isinstance(args[0], str) and "klass" not in kwargs:
+            return original(FutureWarning, *args, **kwargs)
+        return original(*args, **kwargs)
+
+    dec.deprecate_kwarg = compat
+    try:
+        yield
+    finally:
+        dec.deprecate_kwarg = original
+
+
+@functools.lru_cache(maxsize=1)
+def rliable_modules() -> tuple[Any, Any]:
+    """``(rliable.library, rliable.metrics)``, working around the arch/pandas clash if needed."""
+    try:
+        from rliable import library, metrics
+    except TypeError:
+        import sys
+
+        for name in [m for m in sys.modules if m == "arch" or m.startswith(("arch.", "rliable"))]:
+            del sys.modules[name]
+        with _pandas_deprecate_kwarg_compat():
+            from rliable import library, metrics
+    return library, metrics
+
+
+# -- per-seed scores ---------------------------------------------------------------------
+
+
+def per_seed_scores(arm: ArmData) -> dict[str, dict[int, float]]:
+    """metric -> {seed: mean over that seed's evaluation episodes} for the finished trials."""
+    out: dict[str, dict[int, float]] = {m: {} for m in METRICS}
+    for t in arm.done:
+        eps = t.episodes
+        for metric, (key, _) in METRICS.items():
+            vals = [float(e[key]) for e in eps if e.get(key) is not None]
+            if vals:
+                out[metric][t.seed] = float(statistics.fmean(vals))
+    return out
+
+
+# -- aggregates ---------------------------------------------------------------------------
+
+
+@dataclass
+class Estimate:
+    value: float
+    ci: tuple[float, float] | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"value": _clean(self.value), "ci95": None if self.ci is None else [_clean(c) for c in self.ci]}
+
+
+@dataclass
+class ArmStats:
+    label: str
+    n_seeds: int
+    per_seed: dict[int, float]
+    estimates: dict[str, Estimate] = field(default_factory=dict)  # mean | median | iqm
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "n_seeds": self.n_seeds,
+            "per_seed": {str(k): _clean(v) for k, v in sorted(self.per_seed.items())},
+            **{k: e.to_dict() for k, e in self.estimates.items()},
+        }
+
+
+@dataclass
+class Improvement:
+    x: str
+    y: str
+    value: float
+    ci: tuple[float, float] | None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"x": self.x, "y": self.y, "p_x_better": _clean(self.value),
+                "ci95": None if self.ci is None else [_clean(c) for c in self.ci]}
+
+
+@dataclass
+class MetricStats:
+    metric: str
+    arms: dict[str, ArmStats]
+    improvement: list[Improvement]
+    overlaps: dict[str, list[tuple[str, str]]]  # statistic -> arm pairs whose CIs overlap
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "arms": {k: a.to_dict() for k, a in self.arms.items()},
+            "probability_of_improvement": [i.to_dict() for i in self.improvement],
+            "ci_overlaps": {k: [list(p) for p in v] for k, v in self.overlaps.items()},
+        }
+
+
+def _clean(x: float) -> float | None:
+    return None if x is None or not math.isfinite(float(x)) else float(x)
+
+
+def _interval_estimates(library: Any, scores: Mapping[str, Any], func: Any, reps: int, seed: int):
+    """``rliable.library.get_interval_estimates`` (percentile CIs), seeded and quiet."""
+    with warnings.catch_warnings():
+        # arch >= 7 prefers generator= over rliable's random_state=; the draws are the same
+        warnings.simplefilter("ignore", FutureWarning)
+        return library.get_interval_estimates(
+            scores, func, method="percentile", reps=int(reps), confidence_interval_size=CONFIDENCE,
+            random_state=np.random.RandomState(seed),
+        )
+
+
+def _aggregate(metrics: Any):
+    # median over all runs: rliable's aggregate_median is the median over *tasks* of the
+    # per-task means, which with one task (one scenario) is just the mean again.
+    def func(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_mean(x), float(np.median(x)), metrics.aggregate_iqm(x)])
+
+    return func
+
+
+def aggregate(
+    scores: Mapping[str, Mapping[int, float]], reps: int = DEFAULT_REPS, seed: int = 0
+) -> dict[str, ArmStats]:
+    """Mean, median and IQM per arm with stratified-bootstrap 95% CIs (see the module doc)."""
+    library, metrics = rliable_modules()
+    func = _aggregate(metrics)
+    out: dict[str, ArmStats] = {}
+    for label, per_seed in scores.items():
+        vals = np.array([per_seed[s] for s in sorted(per_seed)], dtype=float).reshape(-1, 1)
+        st = ArmStats(label, len(vals), dict(per_seed))
+        if len(vals) == 0:
+            st.estimates = {k: Estimate(math.nan, None) for k in STATISTICS}
+        elif len(vals) == 1:
+            point = func(vals)
+            st.estimates = {k: Estimate(float(point[i]), None) for i, k in enumerate(STATISTICS)}
+        else:
+            point, ci = _interval_estimates(library, {label: vals}, func, reps, seed)
+            st.estimates = {
+                k: Estimate(float(point[label][i]), (float(ci[label][0][i]), float(ci[label][1][i])))
+                for i, k in enumerate(STATISTICS)
+            }
+        out[label] = st
+    return out
+
+
+def probability_of_improvement(
+    scores: Mapping[str, Mapping[int, float]], reps: int = DEFAULT_REPS, seed: int = 0
+) -> list[Improvement]:
+    """``P(X > Y)`` for every ordered pair of arms with scores, with bootstrap 95% CIs."""
+    library, metrics = rliable_modules()
+    labels = [k for k, v in scores.items() if v]
+    out: list[Improvement] = []
+    for i, x in enumerate(labels):
+        for y in labels[i + 1:]:
+            sx = np.array([scores[x][s] for s in sorted(scores[x])], dtype=float).reshape(-1, 1)
+            sy = np.array([scores[y][s] for s in sorted(scores[y])], dtype=float).reshape(-1, 1)
+            p = float(metrics.probability_of_improvement(sx, sy))
+            ci = None
+            if len(sx) > 1 or len(sy) > 1:
+                _, cis = _interval_estimates(library, {"pair": [sx, sy]},
+                                             metrics.probability_of_improvement, reps, seed)
+                ci = (float(np.ravel(cis["pair"])[0]), float(np.ravel(cis["pair"])[1]))
+            out.append(Improvement(x, y, p, ci))
+            out.append(Improvement(y, x, 1.0 - p, None if ci is None else (1.0 - ci[1], 1.0 - ci[0])))
+    order = {k: i for i, k in enumerate(labels)}
+    return sorted(out, key=lambda r: (order[r.x], order[r.y]))
+
+
+def ci_overlaps(arms: Mapping[str, ArmStats], statistic: str) -> list[tuple[str, str]]:
+    """Pairs of arms whose 95% CIs of ``statistic`` overlap (arms without a CI are skipped)."""
+    labels = [k for k, a in arms.items() if a.estimates.get(statistic) and a.estimates[statistic].ci]
+    out = []
+    for i, x in enumerate(labels):
+        for y in labels[i + 1:]:
+            a, b = arms[x].estimates[statistic].ci, arms[y].estimates[statistic].ci
+            if a[0] <= b[1] and b[0] <= a[1]:
+                out.append((x, y))
+    return out
+
+
+def metric_stats(arms: Sequence[ArmData], reps: int = DEFAULT_REPS, seed: int = 0) -> dict[str, MetricStats]:
+    """Everything the report's tables show, per metric (``return``, ``survival_s``)."""
+    per_arm = {a.label: per_seed_scores(a) for a in arms}
+    out = {}
+    for metric in METRICS:
+        scores = {label: s[metric] for label, s in per_arm.items()}
+        agg = aggregate(scores, reps, seed)
+        out[metric] = MetricStats(
+            metric=metric, arms=agg, improvement=probability_of_improvement(scores, reps, seed),
+            overlaps={k: ci_overlaps(agg, k) for k in ("mean", "iqm")},
+        )
+    return out
+
+
+def bootstrap_mean_band(values: np.ndarray, reps: int = DEFAULT_REPS, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """95% percentile bootstrap band of the mean over rows (seeds) at each column (step)."""
+    rng = np.random.RandomState(seed)
+    n = values.shape[0]
+    idx = rng.randint(0, n, size=(reps, n))
+    means = values[idx].mean(axis=1)  # (reps, steps)
+    lo, hi = np.percentile(means, [100 * (1 - CONFIDENCE) / 2, 100 * (1 + CONFIDENCE) / 2], axis=0)
+    return lo, hi
+
+
+__all__ = [
+    "DEFAULT_REPS",
+    "METRICS",
+    "ArmStats",
+    "Estimate",
+    "Improvement",
+    "MetricStats",
+    "aggregate",
+    "bootstrap_mean_band",
+    "ci_overlaps",
+    "metric_stats",
+    "per_seed_scores",
+    "probability_of_improvement",
+    "rliable_modules",
+]

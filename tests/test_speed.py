@@ -1,0 +1,293 @@
+"""Speed options: bf16 autocast, channels_last, "auto" calibration and its cache, threads.
+
+No speed-up is asserted (the test machine is shared and noisy); correctness is:
+outputs stay float32, channels_last computes the same function, "auto" measures
+once and then reuses its cached decision, and bf16 still learns what fp32 learns.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from drivefx_core import policy_kwargs
+from drivefx_core import speed as speed_mod
+from drivefx_core.errors import ConfigError
+from drivefx_core.extractor import DrivefxExtractor, build_extractor
+from drivefx_core.speed import (
+    SPEED_DEFAULTS,
+    bf16_supported,
+    cpu_bf16_flags,
+    resolve_speed,
+    set_threads,
+    speed_kwargs,
+)
+
+SPACE = gym.spaces.Box(0, 255, (1, 64, 64), np.uint8)
+
+
+@pytest.fixture(autouse=True)
+def cache_dir(tmp_path, monkeypatch):
+    """Every test gets its own speed cache (never the user's ~/.cache/drivefx)."""
+    d = tmp_path / "cache"
+    monkeypatch.setenv(speed_mod.CACHE_ENV_VAR, str(d))
+    return d
+
+
+def _pair(**fast):
+    torch.manual_seed(0)
+    base = build_extractor("nature_cnn", SPACE)
+    other = build_extractor("nature_cnn", SPACE, **fast)
+    other.load_state_dict(base.state_dict())
+    return base, other
+
+
+def _images(n=8, seed=0):
+    return torch.rand((n, *SPACE.shape), generator=torch.Generator().manual_seed(seed))
+
+
+# -- outputs and numerics -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_bf16_output_is_float32_and_trains(channels_last):
+    base, ext = _pair(precision="bf16", channels_last=channels_last)
+    x = _images()
+    out = ext(x)
+    assert out.dtype == torch.float32
+    out.sum().backward()
+    grads = [p.grad for p in ext.parameters()]
+    assert all(g is not None and g.dtype == torch.float32 for g in grads)
+    ref = base(x)
+    # bf16 keeps ~3 significant digits: close, not equal
+    rel = (out - ref).abs().max() / ref.abs().max().clamp_min(1e-6)
+    assert rel < 0.05, float(rel)
+
+
+def test_channels_last_computes_the_same_function():
+    base, ext = _pair(channels_last=True)
+    x = _images()
+    torch.testing.assert_close(ext(x), base(x), rtol=1e-4, atol=1e-5)
+    conv = ext.backbone[0].weight
+    assert conv.is_contiguous(memory_format=torch.channels_last)
+
+
+def test_default_is_the_plain_fp32_path():
+    ext = build_extractor("nature_cnn", SPACE)
+    assert not ext._fast
+    s = ext.speed_settings
+    assert (s["precision"], s["channels_last"], s["compile"], s["source"]) == ("fp32", False, False, "explicit")
+    assert s["numerics"] == "fp32"
+    x = _images(2)
+    torch.testing.assert_close(ext(x), ext._features(x))
+
+
+def test_speed_options_validated_up_front():
+    with pytest.raises(ConfigError, match="precision='fp16'"):
+        DrivefxExtractor(SPACE, extractor="nature_cnn", precision="fp16")
+    with pytest.raises(ConfigError, match="channels_last='yes'"):
+        policy_kwargs("nature_cnn", channels_last="yes")
+    with pytest.raises(ConfigError, match="compile"):
+        policy_kwargs("nature_cnn", compile="auto")
+    with pytest.raises(ConfigError, match="precision"):
+        resolve_speed("nature_cnn", precision="half")
+    pk = policy_kwargs("nature_cnn", precision="bf16", channels_last=True)
+    assert pk["features_extractor_kwargs"]["precision"] == "bf16"
+
+
+def test_extractor_with_speed_options_pickles_and_copies():
+    ext = build_extractor("nature_cnn", SPACE, precision="bf16", channels_last=True)
+    ext(_images(2))
+    for clone in (copy.deepcopy(ext), pickle.loads(pickle.dumps(ext))):
+        assert clone(_images(2)).dtype == torch.float32
+
+
+# -- resolve_speed and "auto" -------------------------------------------------------------------
+
+
+def test_resolve_speed_reports_what_runs():
+    s = resolve_speed("nature_cnn", (1, 64, 64), "bf16", True, "cpu")
+    assert (s["precision"], s["channels_last"], s["compile"]) == ("bf16", True, False)
+    assert s["label"] == "bf16+channels_last"
+    assert s["source"] == "explicit" and s["calibration"] is None
+    assert s["numerics"].startswith("bf16")
+    assert s["requested"] == {"precision": "bf16", "channels_last": True, "compile": False}
+    for key in ("device", "device_name", "torch", "cpu_capability", "cpu_bf16_flags", "bf16_supported", "threads"):
+        assert key in s
+    assert speed_kwargs(s) == {"precision": "bf16", "channels_last": True, "compile": False}
+    json.dumps(s)  # recordable as is in a trial's config.json
+    assert speed_kwargs(resolve_speed("nature_cnn")) == SPEED_DEFAULTS
+
+
+def test_auto_calibrates_once_then_reuses_the_cache(cache_dir, monkeypatch):
+    monkeypatch.setattr(speed_mod, "CALIBRATION_BATCH", 8)  # small and quick
+    monkeypatch.setattr(speed_mod, "CALIBRATION_REPEATS", 1)
+    ext = build_extractor("nature_cnn", SPACE, precision="auto", channels_last="auto")
+    assert ext.speed_settings is None  # "auto" waits for the input's device
+    kw = dict(obs_shape=(1, 64, 64), precision="auto", channels_last="auto", device="cpu",
+              extractor_kwargs=ext._speed_build_kwargs)
+    first = resolve_speed("nature_cnn", **kw)
+    assert first["source"] == "calibrated"
+    cal = first["calibration"]
+    expected = {"fp32", "fp32+channels_last"}
+    if bf16_supported("cpu"):
+        expected |= {"bf16", "bf16+channels_last"}
+    assert set(cal["obs_per_s"]) == expected
+    assert all(v > 0 for v in cal["obs_per_s"].values())
+    assert cal["batch_size"] == 8
+    assert first["label"] in expected
+    data = json.loads((cache_dir / "speed.json").read_text())
+    [entry] = data["entries"].values()
+    assert entry["key"]["extractor"] == "nature_cnn" and entry["key"]["obs_shape"] == [1, 64, 64]
+    assert entry["key"]["torch"] == torch.__version__
+    assert entry["key"]["threads"] == torch.get_num_threads()
+
+    def no_calibration(*a, **k):
+        raise AssertionError("calibrated again instead of using the cache")
+
+    monkeypatch.setattr(speed_mod, "calibrate", no_calibration)
+    again = resolve_speed("nature_cnn", **kw)
+    assert again["source"] == "cache"
+    assert speed_kwargs(again) == speed_kwargs(first)
+    # the extractor's own "auto" resolves at its first forward, from the same cache
+    assert ext(_images(2)).dtype == torch.float32
+    assert ext.speed_settings["source"] == "cache"
+    assert speed_kwargs(ext.speed_settings) == speed_kwargs(first)
+    # another shape is another decision; recalibrate=True measures again
+    monkeypatch.setattr(speed_mod, "calibrate", lambda *a, **k: {"precision": "fp32", "channels_last": True})
+    other = resolve_speed("nature_cnn", **{**kw, "obs_shape": (2, 64, 64)})
+    assert other["source"] == "calibrated" and other["channels_last"] is True
+    assert resolve_speed("nature_cnn", **kw, recalibrate=True)["source"] == "calibrated"
+    assert len(json.loads((cache_dir / "speed.json").read_text())["entries"]) == 2
+
+
+def test_auto_never_tries_bf16_without_native_support(monkeypatch):
+    monkeypatch.setattr(speed_mod, "bf16_supported", lambda device="cpu": False)
+    assert speed_mod.candidates("auto", False, "cpu") == [("fp32", False)]
+    s = resolve_speed("nature_cnn", (1, 64, 64), "auto", False, "cpu")
+    assert s["source"] == "only-candidate" and s["precision"] == "fp32"
+    assert speed_mod.candidates("auto", "auto", "cpu") == [("fp32", False), ("fp32", True)]
+
+
+def test_calibration_keeps_the_baseline_unless_clearly_faster(monkeypatch):
+    times = {"fp32": [1.0], "fp32+channels_last": [0.97]}  # 3% faster: within the margin
+    monkeypatch.setattr(speed_mod, "interleaved", lambda fns, repeats, device, warmup=1: times)
+    cal = speed_mod.calibrate("nature_cnn", (1, 64, 64), [("fp32", False), ("fp32", True)], "cpu", batch_size=4)
+    assert (cal["precision"], cal["channels_last"]) == ("fp32", False)
+    times["fp32+channels_last"] = [0.5]
+    cal = speed_mod.calibrate("nature_cnn", (1, 64, 64), [("fp32", False), ("fp32", True)], "cpu", batch_size=4)
+    assert (cal["precision"], cal["channels_last"]) == ("fp32", True)
+
+
+# -- machine and threads -------------------------------------------------------------------------
+
+
+def test_cpu_bf16_detection_is_consistent():
+    flags = cpu_bf16_flags()
+    assert set(flags) <= {"avx512_bf16", "amx_bf16"}
+    if flags:
+        assert bf16_supported("cpu")
+    assert isinstance(speed_mod.cpu_capability(), str)
+
+
+def test_set_threads_sets_and_returns_previous():
+    before = torch.get_num_threads()
+    prev = set_threads(1)
+    try:
+        assert prev["num_threads"] == before
+        assert torch.get_num_threads() == 1
+        with speed_mod.threads(2):
+            assert torch.get_num_threads() == 2
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(ConfigError):
+        set_threads(-1)
+
+
+# -- PPO: ortho_init, save/load, and learning in bf16 ------------------------------------------------
+
+
+class BarEnv(gym.Env):
+    """A tiny image task: a bright bar left or right; +1 for steering toward it, else -1.
+
+    One step per episode, so PPO must read the image: the return of a policy
+    that ignores it is 0 on average.
+    """
+
+    def __init__(self, size: int = 64) -> None:
+        self.observation_space = gym.spaces.Box(0, 255, (1, size, size), np.uint8)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.size = size
+        self.side = 1
+
+    def new_image(self) -> np.ndarray:
+        self.side = int(self.np_random.choice([-1, 1]))
+        img = np.zeros((1, self.size, self.size), np.uint8)
+        col = self.size // 4 if self.side < 0 else 3 * self.size // 4
+        img[0, :, col - 4 : col + 4] = 255
+        return img
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.new_image(), {}
+
+    def step(self, action):
+        reward = 1.0 if float(np.asarray(action).ravel()[0]) * self.side > 0 else -1.0
+        return self.new_image(), reward, True, False, {}
+
+
+def accuracy(model, n: int = 100) -> float:
+    env = BarEnv()
+    env.reset(seed=12345)
+    hits = 0
+    for _ in range(n):
+        obs = env.new_image()
+        action, _ = model.predict(obs, deterministic=True)
+        hits += float(action[0]) * env.side > 0
+    return hits / n
+
+
+def _ppo(**speed):
+    from stable_baselines3 import PPO
+
+    return PPO("CnnPolicy", BarEnv(), n_steps=128, batch_size=64, n_epochs=4, learning_rate=1e-3,
+               seed=0, verbose=0, device="cpu",
+               policy_kwargs=policy_kwargs("nature_cnn", features_dim=64, **speed))
+
+
+def test_ppo_with_channels_last_and_bf16_saves_and_loads(tmp_path):
+    from stable_baselines3 import PPO
+
+    model = _ppo(precision="bf16", channels_last=True)  # ortho_init ran on NCHW weights
+    model.learn(128)
+    ext = model.policy.features_extractor
+    assert ext.speed_settings["label"] == "bf16+channels_last"
+    assert ext.backbone[0].weight.is_contiguous(memory_format=torch.channels_last)
+    model.save(tmp_path / "m.zip")
+    loaded = PPO.load(tmp_path / "m.zip", device="cpu")
+    obs = BarEnv().reset(seed=1)[0]
+    a1, _ = model.predict(obs, deterministic=True)
+    a2, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_allclose(a1, a2, atol=1e-5)
+    assert loaded.policy.features_extractor.speed_request["precision"] == "bf16"
+
+
+def test_bf16_channels_last_learns_what_fp32_learns():
+    """PPO + nature_cnn reaches the same accuracy on the bar task in fp32 and in bf16 + channels_last."""
+    results = {}
+    with speed_mod.threads(1):  # fast and steady on a shared 2-core machine
+        for name, speed in (("fp32", {}), ("bf16", {"precision": "bf16", "channels_last": True})):
+            model = _ppo(**speed)
+            before = accuracy(model)
+            model.learn(512)
+            results[name] = (before, accuracy(model))
+    for name, (_before, after) in results.items():
+        assert after >= 0.9, (name, results)
+    assert abs(results["fp32"][1] - results["bf16"][1]) <= 0.1, results
