@@ -20,15 +20,12 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from conftest import assert_one_line_error, make_plugin_dist
+from test_study import _overrides, _set_args
 
-ray = pytest.importorskip("ray")
-
-from conftest import assert_one_line_error, make_plugin_dist  # noqa: E402
-from test_study import _overrides, _set_args  # noqa: E402
-
-from drivefx_core.errors import ConfigError, DrivefxError  # noqa: E402
-from drivefx_core.executors import make_executor  # noqa: E402
-from drivefx_core.executors.ray_executor import (  # noqa: E402
+from drivefx_core.errors import ConfigError, DrivefxError
+from drivefx_core.executors import make_executor
+from drivefx_core.executors.ray_executor import (
     ProgressBoard,
     RayExecutor,
     _run_trial_task,
@@ -37,17 +34,19 @@ from drivefx_core.executors.ray_executor import (  # noqa: E402
     shared_anchor,
     worker_env,
 )
-from drivefx_core.study import compare, plan_study  # noqa: E402
-from drivefx_core.trial import checkpoints  # noqa: E402
+from drivefx_core.study import compare, plan_study
+from drivefx_core.trial import checkpoints
 
 STEPS = 128
 
 
 @pytest.fixture(scope="module")
 def cluster():
+    """A real local Ray cluster for the module (the tests without Ray need none)."""
+    ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, logging_level="warning")
     try:
-        yield
+        yield ray
     finally:
         ray.shutdown()
 
@@ -59,10 +58,13 @@ def _cli():
 
 
 def _files(root: Path) -> list[str]:
-    """Every file under ``root``, TensorBoard event names (time, host, pid) normalised."""
+    """Every file under ``root``, TensorBoard event names (time, host, pid) normalised.
+
+    ``report/`` is left out: the CLI's compare writes it afterwards, whatever the executor.
+    """
     names = []
     for p in root.rglob("*"):
-        if p.is_file():
+        if p.is_file() and p.relative_to(root).parts[0] != "report":
             rel = str(p.relative_to(root))
             names.append(re.sub(r"events\.out\.tfevents\..*$", "events.out.tfevents.*", rel))
     return sorted(names)
@@ -288,6 +290,7 @@ def test_executor_options_are_checked_before_training(tmp_path, extra, needle):
 
 
 def test_resources_env_and_gpu_share(cluster, tmp_path, monkeypatch):
+    ray = cluster
     plan = plan_study(["nature_cnn"], steps=64, seeds=1, out=tmp_path / "s",
                       overrides={**_overrides(), "train.n_envs": 3})
     ex = RayExecutor()

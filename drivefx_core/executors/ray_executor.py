@@ -283,7 +283,6 @@ class RayExecutor:
         runtime_env: Mapping[str, Any] | None = None,
         poll_s: float = 1.0,
     ) -> None:
-        import_ray()  # fail now, before planning or training, if Ray is missing
         if cpus_per_trial is not None and not (cpus_per_trial > 0):
             raise ConfigError(f"--cpus-per-trial must be a positive number, got {cpus_per_trial!r}.")
         if gpus_per_trial is not None and (gpus_per_trial < 0 or
@@ -294,6 +293,7 @@ class RayExecutor:
             )
         if max_retries < 0:
             raise ConfigError(f"max_retries must be >= 0, got {max_retries!r}.")
+        import_ray()  # fail now, before planning or training, if Ray is missing
         self.address = address
         self.num_cpus = num_cpus
         self.cpus_per_trial = cpus_per_trial
