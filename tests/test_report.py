@@ -241,6 +241,33 @@ def test_report_numbers_equal_the_trial_files(report, study):
     assert rec["missing"] == []
 
 
+def test_bootstrap_intervals_equal_rliables_own_functions(study):
+    """The fast in-bootstrap statistics give exactly rliable's intervals (same resamples)."""
+    from drivefx_core.report.data import load_study
+    from drivefx_core.report.stats import (
+        aggregate,
+        per_seed_scores,
+        probability_of_improvement,
+        rliable_modules,
+    )
+
+    library, metrics = rliable_modules()
+    scores = {a.label: per_seed_scores(a)["survival_s"] for a in load_study(study).arms}
+    reps = 300
+    agg = aggregate(scores, reps=reps)
+    pois = {(p.x, p.y): p for p in probability_of_improvement(scores, reps=reps)}
+    x, y = (np.array([scores[a][s] for s in SEEDS]).reshape(-1, 1) for a in EXTRACTORS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        _, ci = library.get_interval_estimates({"x": x}, lambda v: np.array([metrics.aggregate_iqm(v)]),
+                                               reps=reps, random_state=np.random.RandomState(0))
+        _, pci = library.get_interval_estimates({"p": [x, y]}, metrics.probability_of_improvement,
+                                                reps=reps, random_state=np.random.RandomState(0))
+    assert agg[EXTRACTORS[0]].estimates["iqm"].ci == pytest.approx((ci["x"][0][0], ci["x"][1][0]))
+    assert pois[tuple(EXTRACTORS)].ci == pytest.approx(tuple(np.ravel(pci["p"])))
+    assert pois[tuple(EXTRACTORS)].value == pytest.approx(metrics.probability_of_improvement(x, y))
+
+
 def test_cost_is_measured_on_the_studys_observation_space(report):
     import gymnasium as gym
 
@@ -340,10 +367,26 @@ def test_report_command_via_the_installed_script(study, tmp_path):
     assert not list(out.glob("*.gif")) and (out / "learning_curves.png").is_file()
 
     assert_one_line_error(run_cli("report", str(tmp_path / "nope")), "does not exist")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["{tmp}/empty"], "is not a study folder (study.json missing)"),
+    (["{study}/sam_msnet/seed_0"], "is a trial folder, not a study"),
+    (["{study}/study.json"], "is not a folder"),
+    (["{study}", "--reps", "0"], "--reps must be a positive integer"),
+    (["{study}", "--reps", "many"], "--reps must be a positive integer, got 'many'"),
+    (["{study}", "--out", "{study}/study.json"], "is a file, not a folder"),
+])
+def test_report_refuses_bad_input_in_one_line(study, tmp_path, args, needle):
+    from drivefx_core.cli.main import cli
+
     (tmp_path / "empty").mkdir()
-    assert_one_line_error(run_cli("report", str(tmp_path / "empty")), "is not a study folder")
-    assert_one_line_error(run_cli("report", str(study / "sam_msnet" / "seed_0")), "is a trial folder")
-    assert_one_line_error(run_cli("report", str(study), "--reps", "0"), "--reps must be a positive integer")
+    args = [a.format(tmp=tmp_path, study=study) for a in args]
+    res = CliRunner().invoke(cli, ["report", *args])
+    assert res.exit_code == 2, res.output
+    assert "Traceback" not in res.output
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], res.stderr
 
 
 def test_compare_writes_the_report_unless_told_not_to(study, tmp_path, monkeypatch):

@@ -300,7 +300,8 @@ def report_after_compare(study: str | os.PathLike, echo: Callable[[str], None] |
         say(f"Warning: the report could not be written ({type(exc).__name__}: {first}); "
             f"the study is fine: retry with `drivefx report {study}`.")
         return None
-    click.echo(f"Report: {rep.html}")
+    n = len(rep.warnings)
+    click.echo(f"Report: {rep.html}" + (f" ({n} warning(s) inside)" if n else ""))
     return rep
 
 

@@ -50,8 +50,10 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
     ev = rec["evaluation"]
     b: list[Block] = [("h1", f"drivefx report: {Path(rec['study']).name}")]
     seeds_line = ", ".join(str(s) for s in rec["seeds"]) or "none"
+    names = ", ".join(a["label"] for a in arms) or "none"
     b.append(("p", f"Scenario **{rec['scenario']}**, **{rec['steps']:,}** training steps per trial, "
-                   f"seeds {seeds_line}, {len(arms)} extractor(s). Final evaluation: "
+                   f"{len(rec['seeds'])} seed(s) per extractor (seeds {seeds_line}), {len(arms)} "
+                   f"extractor(s): {names}. Final evaluation: "
                    f"{ev.get('episodes')} episodes per trial on fixed seeds "
                    f"{_seed_range(ev.get('seeds', []))}, "
                    f"{'deterministic' if ev.get('deterministic', True) else 'stochastic'} actions. "

@@ -18,6 +18,10 @@ What is computed (docs/reports.md says the same):
   ``n_X * n_Y``) with a 95% CI from the stratified independent bootstrap of
   ``get_interval_estimates``. ``P(Y > X) = 1 - P(X > Y)`` exactly, so each pair is
   bootstrapped once and the reverse is its complement.
+* The reported values come from rliable's functions. Inside the bootstrap, numpy
+  re-implementations of the same functions are used (rliable's call scipy, about
+  1 ms per resample), after checking on the data that they give rliable's values;
+  the resamples themselves are rliable's (``StratifiedBootstrap`` from arch).
 * Resamples: ``reps`` (default :data:`DEFAULT_REPS`), drawn from
   ``numpy.random.RandomState(seed)`` (default 0): the same study gives the same
   intervals.
@@ -25,7 +29,6 @@ What is computed (docs/reports.md says the same):
 
 from __future__ import annotations
 
-import contextlib
 import functools
 import math
 import statistics
@@ -47,47 +50,14 @@ METRICS = {
 STATISTICS = ("mean", "median", "iqm")
 
 
-@contextlib.contextmanager
-def _pandas_deprecate_kwarg_compat():
-    """Let arch < 8 import under pandas >= 3.
-
-    rliable (``arch<8``) imports ``arch.bootstrap``, whose package ``__init__`` calls
-    pandas' private ``deprecate_kwarg(old, new)``; pandas 3 made the warning class the
-    first argument, so the import raises ``TypeError``. For the import only, accept the
-    old call form and pass ``FutureWarning`` (what pandas 2 used); restored right after.
-    """
-    try:
-        import pandas.util._decorators as dec
-    except Exception:  # no pandas internals to adapt
-        yield
-        return
-    original = dec.deprecate_kwarg
-
-    @functools.wraps(original)
-    def compat(*args: Any, **kwargs: Any):
-        if args and isinstance(args[0], str) and "klass" not in kwargs:
-            return original(FutureWarning, *args, **kwargs)
-        return original(*args, **kwargs)
-
-    dec.deprecate_kwarg = compat
-    try:
-        yield
-    finally:
-        dec.deprecate_kwarg = original
-
-
 @functools.lru_cache(maxsize=1)
 def rliable_modules() -> tuple[Any, Any]:
-    """``(rliable.library, rliable.metrics)``, working around the arch/pandas clash if needed."""
-    try:
-        from rliable import library, metrics
-    except TypeError:
-        import sys
+    """``(rliable.library, rliable.metrics)``, imported on first use (they pull in scipy and arch).
 
-        for name in [m for m in sys.modules if m == "arch" or m.startswith(("arch.", "rliable"))]:
-            del sys.modules[name]
-        with _pandas_deprecate_kwarg_compat():
-            from rliable import library, metrics
+    rliable needs ``arch<8``, which does not import under pandas 3: pyproject pins ``pandas<3``.
+    """
+    from rliable import library, metrics
+
     return library, metrics
 
 
@@ -175,13 +145,46 @@ def _interval_estimates(library: Any, scores: Mapping[str, Any], func: Any, reps
         )
 
 
-def _aggregate(metrics: Any):
+def _iqm_fast(x: np.ndarray) -> float:
+    """``scipy.stats.trim_mean(x, 0.25, axis=None)`` (what rliable's aggregate_iqm calls), in numpy."""
+    v = np.sort(np.ravel(x))
+    cut = int(0.25 * v.size)
+    return float(v[cut:v.size - cut].mean())
+
+
+def _aggregates_fast(x: np.ndarray) -> np.ndarray:
     # median over all runs: rliable's aggregate_median is the median over *tasks* of the
     # per-task means, which with one task (one scenario) is just the mean again.
-    def func(x: np.ndarray) -> np.ndarray:
+    return np.array([float(np.mean(np.mean(x, axis=0))), float(np.median(x)), _iqm_fast(x)])
+
+
+def _poi_fast(x: np.ndarray, y: np.ndarray) -> float:
+    """rliable's probability_of_improvement (Mann-Whitney U / (n_x n_y), ties 1/2, mean over tasks)."""
+    per_task = [
+        float(np.mean((x[:, t, None] > y[None, :, t]) + 0.5 * (x[:, t, None] == y[None, :, t])))
+        for t in range(x.shape[1])
+    ]
+    return float(np.mean(per_task))
+
+
+def _rliable_or_fast(fast: Any, reference: Any, *data: np.ndarray) -> Any:
+    """The bootstrap statistic: ``fast`` when it equals rliable's ``reference`` on ``data``.
+
+    rliable's functions call scipy once per resample (~1 ms: minutes for a paper-size
+    study); the numpy versions compute the same numbers ~50x faster. Checked here on
+    the real data; on any difference rliable's own function is used.
+    """
+    if np.allclose(np.asarray(fast(*data), dtype=float), np.asarray(reference(*data), dtype=float),
+                   rtol=1e-9, atol=1e-12):
+        return fast
+    return reference
+
+
+def _aggregate(metrics: Any):
+    def reference(x: np.ndarray) -> np.ndarray:
         return np.array([metrics.aggregate_mean(x), float(np.median(x)), metrics.aggregate_iqm(x)])
 
-    return func
+    return reference
 
 
 def aggregate(
@@ -189,7 +192,7 @@ def aggregate(
 ) -> dict[str, ArmStats]:
     """Mean, median and IQM per arm with stratified-bootstrap 95% CIs (see the module doc)."""
     library, metrics = rliable_modules()
-    func = _aggregate(metrics)
+    reference = _aggregate(metrics)
     out: dict[str, ArmStats] = {}
     for label, per_seed in scores.items():
         vals = np.array([per_seed[s] for s in sorted(per_seed)], dtype=float).reshape(-1, 1)
@@ -197,12 +200,14 @@ def aggregate(
         if len(vals) == 0:
             st.estimates = {k: Estimate(math.nan, None) for k in STATISTICS}
         elif len(vals) == 1:
-            point = func(vals)
+            point = reference(vals)
             st.estimates = {k: Estimate(float(point[i]), None) for i, k in enumerate(STATISTICS)}
         else:
-            point, ci = _interval_estimates(library, {label: vals}, func, reps, seed)
+            point = reference(vals)  # rliable's own functions for the reported values
+            func = _rliable_or_fast(_aggregates_fast, reference, vals)
+            _, ci = _interval_estimates(library, {label: vals}, func, reps, seed)
             st.estimates = {
-                k: Estimate(float(point[label][i]), (float(ci[label][0][i]), float(ci[label][1][i])))
+                k: Estimate(float(point[i]), (float(ci[label][0][i]), float(ci[label][1][i])))
                 for i, k in enumerate(STATISTICS)
             }
         out[label] = st
@@ -223,8 +228,8 @@ def probability_of_improvement(
             p = float(metrics.probability_of_improvement(sx, sy))
             ci = None
             if len(sx) > 1 or len(sy) > 1:
-                _, cis = _interval_estimates(library, {"pair": [sx, sy]},
-                                             metrics.probability_of_improvement, reps, seed)
+                func = _rliable_or_fast(_poi_fast, metrics.probability_of_improvement, sx, sy)
+                _, cis = _interval_estimates(library, {"pair": [sx, sy]}, func, reps, seed)
                 ci = (float(np.ravel(cis["pair"])[0]), float(np.ravel(cis["pair"])[1]))
             out.append(Improvement(x, y, p, ci))
             out.append(Improvement(y, x, 1.0 - p, None if ci is None else (1.0 - ci[1], 1.0 - ci[0])))
