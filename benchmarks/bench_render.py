@@ -8,6 +8,9 @@ steering (uniform in the action box), episodes reset when they end (resets are
 counted in the time). Rounds alternate which env goes first; the report gives
 the median steps/s of each and the median of the per-round ratios fast/stock,
 which is robust to a noisy, shared machine. Single process, one env each.
+``--ceiling`` adds a third env that draws nothing during steps (stock
+conversion of a blank surface, as with SDL's dummy driver; resets still draw,
+so the black-frame guard passes): the most any drawing speed-up can give.
 """
 
 from __future__ import annotations
@@ -24,7 +27,11 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 
-def _block(env, rng: np.random.Generator, steps: int) -> float:
+def _no_drawing(env) -> None:
+    env.unwrapped.observation_type.viewer.enabled = False  # a new viewer comes with each reset
+
+
+def _block(env, rng: np.random.Generator, steps: int, after_reset=None) -> float:
     """Steps/s over ``steps`` random-steering steps, resets included."""
     shape = env.action_space.shape
     start = time.perf_counter()
@@ -33,38 +40,46 @@ def _block(env, rng: np.random.Generator, steps: int) -> float:
         _, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             env.reset()
+            if after_reset is not None:
+                after_reset(env)
     return steps / (time.perf_counter() - start)
 
 
-def bench(name: str, rounds: int, steps: int, seed: int) -> dict:
+def bench(name: str, rounds: int, steps: int, seed: int, ceiling: bool = False) -> dict:
     from drivefx_core.scenarios import make_env
 
     envs = {
         "stock": make_env(name, seed=seed, config={"fast_render": False}),
         "fast": make_env(name, seed=seed, config={"fast_render": True}),
     }
+    if ceiling:
+        envs["nodraw"] = make_env(name, seed=seed, config={"fast_render": False})
+    hooks = {"nodraw": _no_drawing}
     rngs = {key: np.random.default_rng(seed) for key in envs}
     for key, env in envs.items():  # warm-up (imports, first road build)
         env.reset()
-        _block(env, rngs[key], 20)
-    rates: dict[str, list[float]] = {"stock": [], "fast": []}
-    ratios = []
+        if key in hooks:
+            hooks[key](env)
+        _block(env, rngs[key], 20, hooks.get(key))
+    rates: dict[str, list[float]] = {key: [] for key in envs}
+    ratios: dict[str, list[float]] = {key: [] for key in envs if key != "stock"}
+    keys = list(envs)
     for r in range(rounds):
-        order = ("stock", "fast") if r % 2 == 0 else ("fast", "stock")
-        result = {key: _block(envs[key], rngs[key], steps) for key in order}
+        order = keys if r % 2 == 0 else keys[::-1]
+        result = {key: _block(envs[key], rngs[key], steps, hooks.get(key)) for key in order}
         for key in envs:
             rates[key].append(result[key])
-        ratios.append(result["fast"] / result["stock"])
+        for key in ratios:
+            ratios[key].append(result[key] / result["stock"])
     for env in envs.values():
         env.close()
-    return {
-        "scenario": name,
-        "stock": statistics.median(rates["stock"]),
-        "fast": statistics.median(rates["fast"]),
-        "ratio": statistics.median(ratios),
-        "ratio_min": min(ratios),
-        "ratio_max": max(ratios),
-    }
+    row = {"scenario": name}
+    for key in envs:
+        row[key] = statistics.median(rates[key])
+    for key, values in ratios.items():
+        row[f"{key}_ratio"] = statistics.median(values)
+        row[f"{key}_ratio_range"] = (min(values), max(values))
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,18 +88,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=8)
     parser.add_argument("--steps", type=int, default=300, help="steps per env per round")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--ceiling", action="store_true", help="also time an env that draws nothing"
+    )
     args = parser.parse_args(argv)
     from drivefx_core.scenarios import list_scenarios
 
     names = [s.name for s in list_scenarios()] if args.scenario == "all" else [args.scenario]
-    print(f"{'scenario':<14}{'stock steps/s':>15}{'fast steps/s':>14}{'fast/stock':>12}  (min-max)")
+    header = (
+        f"{'scenario':<14}{'stock steps/s':>15}{'fast steps/s':>14}{'fast/stock (min-max)':>26}"
+    )
+    if args.ceiling:
+        header += f"{'no-draw steps/s':>17}{'no-draw/stock':>15}"
+    print(f"{args.rounds} rounds x {args.steps} steps per env, medians")
+    print(header)
     for name in names:
-        row = bench(name, args.rounds, args.steps, args.seed)
-        print(
-            f"{row['scenario']:<14}{row['stock']:>15.1f}{row['fast']:>14.1f}{row['ratio']:>11.2f}x"
-            f"  ({row['ratio_min']:.2f}-{row['ratio_max']:.2f})",
-            flush=True,
-        )
+        row = bench(name, args.rounds, args.steps, args.seed, args.ceiling)
+        lo, hi = row["fast_ratio_range"]
+        ratio = f"{row['fast_ratio']:.2f}x ({lo:.2f}-{hi:.2f})"
+        line = f"{row['scenario']:<14}{row['stock']:>15.1f}{row['fast']:>14.1f}{ratio:>26}"
+        if args.ceiling:
+            line += f"{row['nodraw']:>17.1f}{row['nodraw_ratio']:>14.2f}x"
+        print(line, flush=True)
     return 0
 
 
