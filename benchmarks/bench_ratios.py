@@ -18,14 +18,14 @@ noisy machine only such ratios mean anything. Sections:
 (c) env: the paper scenario's steps/s against stock highway-env racetrack-v1
     with the same config (GrayscaleObservation 150x150, same scaling, weights,
     actions and opponents), random steering, 1 env and SubprocVecEnv.
-    Then the same with every speed option, the thread setting
-    ``OMP_WAIT_POLICY=PASSIVE`` included: that one is read once when torch
-    loads OpenMP, so SB3 defaults and drivefx's settings each run in fresh
-    processes, alternated.
+    With ``--omp-passive``, also the same with ``OMP_WAIT_POLICY=PASSIVE``
+    added: OpenMP reads it once when torch loads, so SB3 defaults and drivefx's
+    settings then each run in fresh processes, alternated.
+    ``--compile`` adds the speed options + ``torch.compile``.
 (d) end to end: ``PPO.learn`` steps/s of the paper's compare (its four
-    extractors) with SB3 defaults (1 env, fp32) against the speed options plus
-    ``OMP_WAIT_POLICY=PASSIVE`` and ``SubprocVecEnv`` with one env per core,
-    each run in a fresh process, alternated.
+    extractors) with SB3 defaults (1 env, fp32) against the speed options and
+    ``SubprocVecEnv`` with one env per core (plus ``OMP_WAIT_POLICY=PASSIVE``
+    with ``--omp-passive``), each run in a fresh process, alternated.
 (e) threads: PPO update (fp32) with torch's default threads against 1 thread
     and against ``OMP_WAIT_POLICY=PASSIVE``, each in a fresh process (OpenMP
     reads the policy once, when torch loads it), processes alternated.
@@ -238,7 +238,8 @@ def env_ratio(n_envs: int, steps: int, repeats: int) -> dict[str, Any]:
 # -- (d) end to end ----------------------------------------------------------------------------
 
 
-def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str) -> dict[str, Any]:
+def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str,
+               passive: bool) -> dict[str, Any]:
     rows = []
     for i, name in enumerate(names):
         s = resolve_speed(name, obs_shape, "auto", "auto", device)  # cached by (b)
@@ -251,13 +252,14 @@ def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str) ->
                                                       device=device, env=DEFAULT_ENV)
             else:
                 runs[which] = bench.ppo_in_subprocess(name, "paper", n_envs=n_envs_fast, rollout=rollout,
-                                                      device=device, speed=s, env=FAST_ENV)
+                                                      device=device, speed=s,
+                                                      env=FAST_ENV if passive else DEFAULT_ENV)
         rows.append({"extractor": name, "settings": s["label"], **runs,
                      "ratio": round(runs["speed"]["steps_per_s"] / runs["defaults"]["steps_per_s"], 3)})
     tot = {k: (sum(r[k]["timed_steps"] for r in rows), sum(r[k]["seconds"] for r in rows))
            for k in ("defaults", "speed")}
     sps = {k: round(n / t, 3) for k, (n, t) in tot.items()}
-    return {"rollout": rollout, "n_envs_fast": n_envs_fast, "rows": rows,
+    return {"rollout": rollout, "n_envs_fast": n_envs_fast, "omp_passive": passive, "rows": rows,
             "compare_steps_per_s": sps, "ratio": round(sps["speed"] / sps["defaults"], 3)}
 
 
@@ -337,10 +339,11 @@ def table(result: dict[str, Any]) -> Table:
     d = result.get("end_to_end")
     if d:
         for r in d["rows"]:
+            extra = " + PASSIVE" if d.get("omp_passive") else ""
             t.add_row("(d)", f"PPO.learn {r['extractor']}: 1 env fp32 vs {r['speed']['n_envs']} envs "
-                      f"{r['settings']} + PASSIVE, steps/s", f"{r['defaults']['steps_per_s']:.2f}",
+                      f"{r['settings']}{extra}, steps/s", f"{r['defaults']['steps_per_s']:.2f}",
                       f"{r['speed']['steps_per_s']:.2f}", f"{r['ratio']:.2f}x", "", "")
-        t.add_row("(d)", "paper compare (4 extractors), total steps/s",
+        t.add_row("(d)", "paper compare (4 extractors: sum of steps / sum of seconds), steps/s",
                   f"{d['compare_steps_per_s']['defaults']:.2f}", f"{d['compare_steps_per_s']['speed']:.2f}",
                   f"{d['ratio']:.2f}x", ">= 2x", "yes" if d["ratio"] >= 2 else "NO")
     return t
@@ -355,13 +358,17 @@ def main(argv: list[str] | None = None) -> int:
                    help="reuse cached 'auto' decisions instead of calibrating again in this run")
     p.add_argument("--compile", action="store_true", help="also time the speed options + torch.compile in (b)")
     p.add_argument("--sections", default="abcde", help="which sections to run (default abcde)")
+    p.add_argument("--extractors", default=",".join(SPEED_EXTRACTORS), help="extractors of section (b)")
+    p.add_argument("--omp-passive", action="store_true",
+                   help="count OMP_WAIT_POLICY=PASSIVE among the speed options in (b) and (d): it helps "
+                        "a lot when other processes compete for the cores and costs ~10%% on an idle machine")
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_ratios.json"))
     args = p.parse_args(argv)
 
     dev = resolve_device(args.device)
     device = dev.type if dev.index is None else str(dev)
     repeats = args.repeats or (2 if args.quick else 3)
-    samples = 128 if args.quick else 192
+    samples = 64 if args.quick else 128
     obs_shape = bench.scenario_obs_shape("paper")
     cores = os.cpu_count() or 1
     result: dict[str, Any] = {
@@ -375,20 +382,21 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if "a" in args.sections:
         log("(a) harness overhead")
-        result["harness"] = harness_overhead("nature_cnn", 256 if args.quick else 512, 128, repeats, device,
+        result["harness"] = harness_overhead("nature_cnn", 256 if args.quick else 384, 128, repeats, device,
                                              {"duration": 40})
         result["extractor_overhead"] = extractor_overhead(obs_shape, samples, repeats + 2, device)
     if "b" in args.sections:
-        result["speed"] = speed_ratios(SPEED_EXTRACTORS, obs_shape, samples, repeats, device,
+        result["speed"] = speed_ratios(args.extractors.split(","), obs_shape, samples, repeats, device,
                                        recalibrate=not args.use_cache, compile_too=args.compile,
-                                       sub_repeats=0 if dev.type == "cuda" else max(2, repeats - 1))
+                                       sub_repeats=max(2, repeats - 1) if args.omp_passive else 0)
     if "c" in args.sections:
         result["env"] = []
         for n in sorted({1, cores}):
             log(f"(c) env paper vs stock, {n} env(s)")
             result["env"].append(env_ratio(n, 100 if args.quick else 200, repeats))
     if "d" in args.sections:
-        result["end_to_end"] = end_to_end(PAPER_EXTRACTORS, obs_shape, 64 if args.quick else 128, cores, device)
+        result["end_to_end"] = end_to_end(PAPER_EXTRACTORS, obs_shape, 32 if args.quick else 64, cores, device,
+                                          args.omp_passive)
     if "e" in args.sections:
         result["threads"] = thread_settings(("nature_cnn", "squeezenet1_1"), obs_shape, samples, repeats, device)
     result["seconds"] = round(time.perf_counter() - t0, 1)

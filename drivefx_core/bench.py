@@ -28,8 +28,8 @@ What each number is:
   steering, resets included, ``DummyVecEnv`` for 1 env and ``SubprocVecEnv``
   for more; worker start-up is not timed.
 * ``ppo``: end-to-end ``PPO.learn`` steps per second (rollouts + updates, SB3's
-  batch 64 and 10 epochs, a short ``n_steps``); the first iteration is a warm-up
-  and is not timed. The split into rollout and update time is reported too.
+  batch 64 and 10 epochs, a short ``n_steps``); a first iteration with one
+  epoch is a warm-up and is not timed. The split into rollout and update time is reported too.
 """
 
 from __future__ import annotations
@@ -423,7 +423,7 @@ def ppo_throughput(
     env_config: Mapping[str, Any] | None = None,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """End-to-end ``PPO.learn`` steps per second; one warm-up iteration, then ``iterations`` timed.
+    """End-to-end ``PPO.learn`` steps per second; one warm-up iteration (1 epoch), then ``iterations`` timed.
 
     ``rollout`` is the steps of one rollout over all envs (``n_steps = rollout // n_envs``);
     SB3's other defaults stay (batch 64, 10 epochs), so the rollout/update balance
@@ -443,16 +443,21 @@ def ppo_throughput(
             n_epochs=n_epochs, device=dev, seed=seed, verbose=0,
             policy_kwargs=policy_kwargs(extractor, **dict(extractor_kwargs or {}), **skw),
         )
-        timer = _ppo_timer()
         per_iter = n_steps * n_envs
-        model.learn(total_timesteps=per_iter * (iterations + 1), callback=timer)
+        # warm-up iteration (oneDNN primitives, first renders) with one epoch: not timed
+        model.n_epochs = 1
+        model.learn(total_timesteps=per_iter)
+        model.n_epochs = n_epochs
+        timer = _ppo_timer()
+        synchronize(dev)
+        t_start = time.perf_counter()
+        model.learn(total_timesteps=per_iter * iterations, callback=timer, reset_num_timesteps=False)
         synchronize(dev)
         t_end = time.perf_counter()
     finally:
         venv.close()
-    starts, ends = timer.starts, timer.ends
-    timed = t_end - starts[1]
-    rollout_s = sum(e - s for s, e in zip(starts[1:], ends[1:], strict=False))
+    timed = t_end - t_start
+    rollout_s = sum(e - s for s, e in zip(timer.starts, timer.ends, strict=False))
     return {
         "extractor": extractor,
         "scenario": scenario,

@@ -413,9 +413,10 @@ def calibrate(
     batch_size: int = CALIBRATION_BATCH,
     repeats: int = CALIBRATION_REPEATS,
 ) -> dict[str, Any]:
-    """Time a training step per candidate (interleaved, median); return the decision.
+    """Time a training step per candidate (interleaved); return the decision.
 
-    The baseline (fp32, NCHW, when it is a candidate) is kept unless another
+    Candidates are compared on their fastest repetition (``best_obs_per_s``;
+    medians are recorded as ``obs_per_s``). The baseline (fp32, NCHW, when it is a candidate) is kept unless another
     candidate is more than :data:`CALIBRATION_MARGIN` faster: a change of
     numerics or layout must buy a real speed-up.
     """
@@ -428,17 +429,20 @@ def calibrate(
             module = _build(extractor, obs_shape, extractor_kwargs or {}, precision=p, channels_last=c, compile=compile)
             fns[label(p, c)] = train_step_fn(module, dev, batch_size, obs_shape)
         times = interleaved(fns, max(1, int(repeats)), dev, warmup=1)
-    med = {k: statistics.median(v) for k, v in times.items()}
-    obs_per_s = {k: batch_size / v for k, v in med.items()}
-    best = min(med, key=med.get)
+    # The decision uses each candidate's fastest repetition: on a shared machine a
+    # neighbour only ever adds time, so the minimum is the least disturbed estimate.
+    fastest = {k: min(v) for k, v in times.items()}
+    obs_per_s = {k: batch_size / statistics.median(v) for k, v in times.items()}
+    best = min(fastest, key=fastest.get)
     base = label("fp32", False)
-    if base in med and best != base and med[best] > med[base] * (1 - CALIBRATION_MARGIN):
+    if base in fastest and best != base and fastest[best] > fastest[base] * (1 - CALIBRATION_MARGIN):
         best = base
     p, c = next((p, c) for p, c in cands if label(p, c) == best)
     return {
         "precision": p,
         "channels_last": c,
-        "obs_per_s": {k: round(v, 2) for k, v in obs_per_s.items()},
+        "obs_per_s": {k: round(v, 2) for k, v in obs_per_s.items()},  # medians
+        "best_obs_per_s": {k: round(batch_size / v, 2) for k, v in fastest.items()},
         "seconds": {k: [round(t, 5) for t in v] for k, v in times.items()},
         "batch_size": int(batch_size),
         "repeats": int(repeats),
