@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import torch
 from torch import nn
-from torch.utils.flop_counter import FlopCounterMode
 
 
 def count_parameters(module: nn.Module) -> tuple[int, int]:
@@ -20,6 +19,9 @@ def flops_per_observation(module: nn.Module, obs_shape: tuple[int, ...]) -> int:
 
     The counter counts a multiply-add as 2 FLOPs and covers matmuls and convolutions.
     """
+    # imported here: it pulls in triton (slow, and it has crashed importing next to a live Ray driver)
+    from torch.utils.flop_counter import FlopCounterMode
+
     was_training = module.training
     module.eval()
     try:

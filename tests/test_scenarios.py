@@ -355,3 +355,14 @@ def test_cli_lists_scenarios_as_json_and_table():
     assert paper["config"]["observation"]["weights"] == list(scenarios.GREY_WEIGHTS)
     table = CliRunner().invoke(scenarios_command, [])
     assert table.exit_code == 0 and "drivefx/Intersection-v0" in table.output
+
+
+def test_intersection_does_not_retune_other_scenarios_traffic():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    before = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
+    env = make_env("intersection", seed=0)
+    env.reset()
+    env.step(env.action_space.sample())
+    env.close()
+    assert (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN) == before

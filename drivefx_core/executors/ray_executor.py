@@ -28,6 +28,11 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+# Load torch's flop counter (and with it triton's native library) before Ray and the
+# simulator are in the process: loading libtriton later, next to a Ray driver that has
+# run pygame envs, was seen to segfault (the end-of-compare report counts FLOPs).
+import torch.utils.flop_counter  # noqa: F401, E402  isort: skip
+
 from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
 from drivefx_core.trial import (

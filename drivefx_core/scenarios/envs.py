@@ -477,8 +477,24 @@ class RoundaboutScenarioEnv(DrivefxEnvMixin, RoundaboutEnv):
         }
 
 
+class IntersectionIDMVehicle(IDMVehicle):
+    """The intersection's traffic.
+
+    intersection-v0 tunes its traffic by assigning class constants
+    (``DISTANCE_WANTED``, ``COMFORT_ACC_*``) on ``other_vehicles_type``; on
+    highway-env's own ``IDMVehicle`` that changes every other scenario in the
+    process. This subclass takes those assignments instead.
+    """
+
+
 class IntersectionScenarioEnv(DrivefxEnvMixin, IntersectionEnv):
     SCENARIO = "intersection"
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        config["other_vehicles_type"] = f"{__name__}.IntersectionIDMVehicle"
+        return config
 
     def _has_arrived(self) -> bool:
         return bool(self.has_arrived(self.vehicle))
