@@ -540,21 +540,13 @@ def train(extractor: str, **kwargs: Any) -> TrialResult:
 
 # -- summary -----------------------------------------------------------------
 
-# two-sided 95% Student t critical values by degrees of freedom
-_T95 = {
-    1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262,
-    10: 2.228, 11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110,
-    18: 2.101, 19: 2.093, 20: 2.086, 21: 2.080, 22: 2.074, 23: 2.069, 24: 2.064, 25: 2.060,
-    26: 2.056, 27: 2.052, 28: 2.048, 29: 2.045, 30: 2.042, 40: 2.021, 60: 2.000, 120: 1.980,
-}
-
-
 def t95(df: int) -> float:
-    """Two-sided 95% t quantile (the table value at or below ``df``: conservative)."""
+    """Two-sided 95% Student t quantile for ``df`` degrees of freedom (scipy)."""
     if df < 1:
         raise ValueError("df must be >= 1")
-    keys = [k for k in _T95 if k <= df]
-    return _T95[max(keys)] if df <= 120 else 1.960
+    from scipy.stats import t
+
+    return float(t.ppf(0.975, df))
 
 
 def mean_ci(values: Sequence[float]) -> tuple[float, tuple[float, float] | None]:

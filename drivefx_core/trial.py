@@ -543,8 +543,11 @@ class _TrialRun:
                 self.prepare_logs(resumed_from)
                 Clock, AtomicCheckpoint, PeriodicEval = _callbacks()
                 self.clock = clock = Clock(before)
+                # what the speed options resolved to ("auto" is measured here, once):
+                # they change numerics, so every attempt records them
+                speed = model.policy.features_extractor.resolve_speed()
                 self.write_status(phase="training", resumed_from=resumed_from,
-                                  timesteps=int(model.num_timesteps))
+                                  timesteps=int(model.num_timesteps), speed=speed)
                 logger = configure(str(self.out), ["csv", "tensorboard"])
                 model.set_logger(logger)
                 progress = RichProgressCallback(

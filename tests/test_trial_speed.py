@@ -1,0 +1,19 @@
+"""Speed options that change numerics are recorded by the trial that used them."""
+
+from __future__ import annotations
+
+import json
+
+from drivefx_core.study import train
+from tests.test_study import STEPS, _overrides
+
+
+def test_trial_records_resolved_speed_settings(tmp_path):
+    overrides = {**_overrides(), "extractor.precision": "bf16", "extractor.channels_last": True}
+    result = train("nature_cnn", steps=STEPS, seed=0, scenario="paper", out=tmp_path / "t", overrides=overrides)
+    assert result.state == "done"
+    config = json.loads((tmp_path / "t" / "config.json").read_text())
+    assert config["extractor_kwargs"]["precision"] == "bf16"
+    speed = json.loads((tmp_path / "t" / "status.json").read_text())["speed"]
+    assert (speed["precision"], speed["channels_last"]) == ("bf16", True)
+    assert "bf16" in speed["numerics"]
