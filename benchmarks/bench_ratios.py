@@ -145,6 +145,8 @@ def harness_overhead(extractor: str, steps: int, n_steps: int, repeats: int, dev
         b = med([x[key] for x in runs["bare"]])
         out[f"{key}_seconds"] = {"drivefx": round(d, 3), "bare": round(b, 3)}
         out[f"{key}_overhead"] = round(d / b - 1, 4)
+        out[f"{key}_overhead_best"] = round(min(x[key] for x in runs["drivefx"])
+                                            / min(x[key] for x in runs["bare"]) - 1, 4)
     return out
 
 
@@ -164,7 +166,8 @@ def extractor_overhead(obs_shape, samples: int, repeats: int, device: str) -> di
     times = interleaved(fns, repeats, device, warmup=1)
     d, b = med(times["drivefx"]), med(times["bare_sb3"])
     return {"samples": samples, "seconds": times, "drivefx_obs_per_s": round(samples / d, 2),
-            "bare_obs_per_s": round(samples / b, 2), "overhead": round(d / b - 1, 4)}
+            "bare_obs_per_s": round(samples / b, 2), "overhead": round(d / b - 1, 4),
+            "overhead_best": round(min(times["drivefx"]) / min(times["bare_sb3"]) - 1, 4)}
 
 
 # -- (b) speed options on vs off ------------------------------------------------------------
@@ -193,8 +196,10 @@ def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, reca
         for k, v in times.items():
             row[f"{k}_obs_per_s"] = round(samples / med(v), 2)
         row["ratio"] = round(med(times["off"]) / med(times["on"]), 3)
+        row["ratio_best"] = round(min(times["off"]) / min(times["on"]), 3)
         if compile_too:
             row["ratio_compile"] = round(med(times["off"]) / med(times["on+compile"]), 3)
+            row["ratio_compile_best"] = round(min(times["off"]) / min(times["on+compile"]), 3)
         if sub_repeats:
             # every speed option, the thread setting included, which OpenMP reads at process start:
             # SB3 defaults and drivefx's options each in fresh processes, alternated
@@ -210,6 +215,7 @@ def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, reca
             row["defaults_obs_per_s"] = round(samples / med(sub["defaults"]), 2)
             row["all_obs_per_s"] = round(samples / med(sub["all"]), 2)
             row["ratio_all"] = round(med(sub["defaults"]) / med(sub["all"]), 3)
+            row["ratio_all_best"] = round(min(sub["defaults"]) / min(sub["all"]), 3)
         rows.append(row)
     return rows
 
@@ -232,7 +238,8 @@ def env_ratio(n_envs: int, steps: int, repeats: int) -> dict[str, Any]:
     sps = {k: round(steps * n_envs / med(v), 2) for k, v in times.items()}
     return {"n_envs": n_envs, "steps_per_env": steps, "seconds": times,
             "drivefx_steps_per_s": sps["drivefx"], "stock_steps_per_s": sps["stock"],
-            "ratio": round(sps["drivefx"] / sps["stock"], 3)}
+            "ratio": round(sps["drivefx"] / sps["stock"], 3),
+            "ratio_best": round(min(times["stock"]) / min(times["drivefx"]), 3)}
 
 
 # -- (d) end to end ----------------------------------------------------------------------------
@@ -287,7 +294,8 @@ def thread_settings(names, obs_shape, samples: int, repeats: int, device: str) -
         base = med(times["default"])
         rows.append({"extractor": name, "samples": samples, "seconds": times,
                      **{f"{k} obs/s": round(samples / med(v), 2) for k, v in times.items()},
-                     **{f"{k} ratio": round(base / med(v), 3) for k, v in times.items()}})
+                     **{f"{k} ratio": round(base / med(v), 3) for k, v in times.items()},
+                     **{f"{k} ratio_best": round(min(times["default"]) / min(v), 3) for k, v in times.items()}})
     return rows
 
 
@@ -298,54 +306,67 @@ def pct(x: float) -> str:
     return f"{100 * x:+.1f}%"
 
 
+def x(v: float) -> str:
+    return f"{v:.2f}x"
+
+
+def met(ok: bool) -> str:
+    return "yes" if ok else "NO"
+
+
 def table(result: dict[str, Any]) -> Table:
-    t = Table(title="drivefx speed ratios (one run; medians of interleaved repetitions)")
-    for col in ("section", "what", "baseline", "drivefx", "ratio", "target", "met"):
-        t.add_column(col, justify="right" if col in ("baseline", "drivefx", "ratio") else "left")
+    """One row per ratio: baseline and drivefx medians, median ratio, best-repetition ratio."""
+    t = Table(title="drivefx speed ratios (one run; interleaved repetitions)")
+    for col in ("", "what", "baseline", "drivefx", "ratio (medians)", "ratio (best reps)", "target", "met"):
+        t.add_column(col, justify="right" if col in ("baseline", "drivefx") or col.startswith("ratio") else "left")
     a = result.get("harness")
     if a and "skipped" not in a:
-        t.add_row("(a)", f"run_trial vs bare SB3 learn, {a['extractor']}, train s",
+        t.add_row("(a)", f"run_trial vs bare SB3 learn ({a['extractor']}, {a['steps']} steps), train s",
                   f"{a['train_seconds']['bare']:.2f}", f"{a['train_seconds']['drivefx']:.2f}",
-                  pct(a["train_overhead"]), "<= +3%", "yes" if a["train_overhead"] <= 0.03 else "NO")
-        t.add_row("(a)", "  same, wall incl. setup (final eval excluded), s",
+                  pct(a["train_overhead"]), pct(a["train_overhead_best"]), "<= +3%",
+                  met(a["train_overhead"] <= 0.03))
+        t.add_row("(a)", "  same, wall incl. env + model setup (final eval excluded), s",
                   f"{a['wall_minus_eval_seconds']['bare']:.2f}", f"{a['wall_minus_eval_seconds']['drivefx']:.2f}",
-                  pct(a["wall_minus_eval_overhead"]), "", "")
+                  pct(a["wall_minus_eval_overhead"]), pct(a["wall_minus_eval_overhead_best"]), "", "")
     elif a:
-        t.add_row("(a)", "run_trial vs bare SB3", "-", "-", "-", "<= +3%", a["skipped"])
+        t.add_row("(a)", "run_trial vs bare SB3", "-", "-", "-", "-", "<= +3%", a["skipped"])
     e = result.get("extractor_overhead")
     if e:
-        t.add_row("(a)", "PPO update: DrivefxExtractor nature_cnn vs SB3 NatureCNN, obs/s",
+        t.add_row("(a)", "PPO update, DrivefxExtractor nature_cnn vs SB3 NatureCNN, obs/s",
                   f"{e['bare_obs_per_s']:.1f}", f"{e['drivefx_obs_per_s']:.1f}", pct(e["overhead"]) + " time",
-                  "<= +3%", "yes" if e["overhead"] <= 0.03 else "NO")
+                  pct(e["overhead_best"]) + " time", "<= +3%", met(e["overhead"] <= 0.03))
     for r in result.get("speed", []):
         target = r["extractor"] in ("sam_msnet", "nature_cnn", "resnet18", "squeezenet1_1")
         t.add_row("(b)", f"PPO update {r['extractor']}: fp32 vs {r['settings']}, obs/s",
-                  f"{r['off_obs_per_s']:.1f}", f"{r['on_obs_per_s']:.1f}", f"{r['ratio']:.2f}x",
-                  ">= 2x" if target else "-", ("yes" if r["ratio"] >= 2 else "NO") if target else "")
+                  f"{r['off_obs_per_s']:.1f}", f"{r['on_obs_per_s']:.1f}", x(r["ratio"]), x(r["ratio_best"]),
+                  ">= 2x" if target else "-", met(r["ratio"] >= 2) if target else "")
         if "ratio_all" in r:
-            t.add_row("(b)", f"  fresh processes: SB3 defaults vs {r['settings']} + OMP_WAIT_POLICY=PASSIVE",
-                      f"{r['defaults_obs_per_s']:.1f}", f"{r['all_obs_per_s']:.1f}", f"{r['ratio_all']:.2f}x",
-                      ">= 2x" if target else "-", ("yes" if r["ratio_all"] >= 2 else "NO") if target else "")
+            t.add_row("(b)", "  fresh processes, + OMP_WAIT_POLICY=PASSIVE, obs/s",
+                      f"{r['defaults_obs_per_s']:.1f}", f"{r['all_obs_per_s']:.1f}", x(r["ratio_all"]),
+                      x(r["ratio_all_best"]), ">= 2x" if target else "-",
+                      met(r["ratio_all"] >= 2) if target else "")
         if "ratio_compile" in r:
             t.add_row("(b)", "  + torch.compile, obs/s", f"{r['off_obs_per_s']:.1f}",
-                      f"{r['on+compile_obs_per_s']:.1f}", f"{r['ratio_compile']:.2f}x", "", "")
+                      f"{r['on+compile_obs_per_s']:.1f}", x(r["ratio_compile"]), x(r["ratio_compile_best"]), "", "")
     for r in result.get("env", []):
-        t.add_row("(c)", f"env steps/s paper vs stock racetrack-v1, {r['n_envs']} env(s)",
-                  f"{r['stock_steps_per_s']:.1f}", f"{r['drivefx_steps_per_s']:.1f}", f"{r['ratio']:.2f}x", "-", "")
-    for r in result.get("threads", []):
-        for k in ("1 thread", "OMP_WAIT_POLICY=PASSIVE"):
-            t.add_row("(e)", f"PPO update {r['extractor']} fp32: torch defaults vs {k}, obs/s",
-                      f"{r['default obs/s']:.1f}", f"{r[k + ' obs/s']:.1f}", f"{r[k + ' ratio']:.2f}x", "-", "")
+        t.add_row("(c)", f"env steps/s, paper vs stock racetrack-v1, {r['n_envs']} env(s)",
+                  f"{r['stock_steps_per_s']:.1f}", f"{r['drivefx_steps_per_s']:.1f}", x(r["ratio"]),
+                  x(r["ratio_best"]), "-", "")
     d = result.get("end_to_end")
     if d:
+        extra = " + PASSIVE" if d.get("omp_passive") else ""
         for r in d["rows"]:
-            extra = " + PASSIVE" if d.get("omp_passive") else ""
             t.add_row("(d)", f"PPO.learn {r['extractor']}: 1 env fp32 vs {r['speed']['n_envs']} envs "
                       f"{r['settings']}{extra}, steps/s", f"{r['defaults']['steps_per_s']:.2f}",
-                      f"{r['speed']['steps_per_s']:.2f}", f"{r['ratio']:.2f}x", "", "")
-        t.add_row("(d)", "paper compare (4 extractors: sum of steps / sum of seconds), steps/s",
+                      f"{r['speed']['steps_per_s']:.2f}", x(r["ratio"]), "(1 run each)", "", "")
+        t.add_row("(d)", "paper compare, 4 extractors (sum of steps / sum of seconds), steps/s",
                   f"{d['compare_steps_per_s']['defaults']:.2f}", f"{d['compare_steps_per_s']['speed']:.2f}",
-                  f"{d['ratio']:.2f}x", ">= 2x", "yes" if d["ratio"] >= 2 else "NO")
+                  x(d["ratio"]), "", ">= 2x", met(d["ratio"] >= 2))
+    for r in result.get("threads", []):
+        for k in ("1 thread", "OMP_WAIT_POLICY=PASSIVE"):
+            t.add_row("(e)", f"PPO update {r['extractor']} fp32, torch defaults vs {k}, obs/s",
+                      f"{r['default obs/s']:.1f}", f"{r[k + ' obs/s']:.1f}", x(r[k + " ratio"]),
+                      x(r[k + " ratio_best"]), "-", "")
     return t
 
 
@@ -386,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
                                              {"duration": 40})
         result["extractor_overhead"] = extractor_overhead(obs_shape, samples, repeats + 2, device)
     if "b" in args.sections:
-        result["speed"] = speed_ratios(args.extractors.split(","), obs_shape, samples, repeats, device,
+        result["speed"] = speed_ratios(args.extractors.split(","), obs_shape, samples, repeats + 2, device,
                                        recalibrate=not args.use_cache, compile_too=args.compile,
                                        sub_repeats=max(2, repeats - 1) if args.omp_passive else 0)
     if "c" in args.sections:

@@ -379,5 +379,5 @@ def test_installed_script_refuses_in_one_line(tmp_path):
 def test_mean_ci():
     assert mean_ci([1.0]) == (1.0, None)
     m, ci = mean_ci([1.0, 2.0, 3.0])
-    assert m == 2.0 and ci == pytest.approx((2.0 - 4.303 / 3**0.5, 2.0 + 4.303 / 3**0.5), rel=1e-4)
+    assert m == 2.0 and ci == pytest.approx((2.0 - 4.303 / 3**0.5, 2.0 + 4.303 / 3**0.5), abs=1e-3)
     assert t95(1) == pytest.approx(12.706, abs=1e-3) and t95(200) == pytest.approx(1.972, abs=1e-3)

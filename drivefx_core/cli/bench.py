@@ -10,6 +10,7 @@ import click
 from rich.console import Console
 from rich.table import Table
 
+from drivefx_core.bench import TRAIN_BATCH
 from drivefx_core.errors import ConfigError
 from drivefx_core.introspect import human
 
@@ -118,9 +119,9 @@ def print_tables(result: dict[str, Any], console: Console) -> None:
         f"{m['threads']} threads; median of {result['repeats']} repeats"
     )
     t = Table(title=f"extractors on {tuple(result['obs_shape'])} observations")
-    for col in ("extractor", "speed", "params", "FLOPs/obs", "latency ms (b=1)", "train obs/s (b=64)",
-                "train peak MB"):
-        t.add_column(col, justify="left" if col in ("extractor", "speed") else "right")
+    for col in ("extractor", "speed", "params", "FLOPs/obs", "ms b=1", "train obs/s", "peak MB"):
+        t.add_column(col, justify="left" if col in ("extractor", "speed") else "right",
+                     no_wrap=col == "extractor")
     for r in result["extractors"]:
         t.add_row(r["extractor"], r["speed_label"], human(r["params"]), human(r["flops"]),
                   f"{r['latency_ms']:.2f}", f"{r['train_obs_per_s']:.1f}", _mb(r.get("memory")))
@@ -144,8 +145,9 @@ def print_tables(result: dict[str, Any], console: Console) -> None:
                       f"{r['steps_per_s']:.2f}", f"{r['rollout_seconds']:.2f}", f"{r['update_seconds']:.2f}")
         console.print(t)
     console.print(
-        "memory: peak RSS growth of a fresh process over its post-import RSS (VmHWM) on CPU, "
-        "torch.cuda.max_memory_allocated on CUDA. Compare ratios within one run only."
+        "ms b=1: batch-1 no-grad forward (median). train obs/s: forward + backward + Adam at batch "
+        f"{TRAIN_BATCH}. peak MB: training-step memory (CPU: peak RSS growth of a fresh process over its "
+        "post-import RSS; CUDA: max_memory_allocated). Compare ratios within one run only."
     )
 
 
