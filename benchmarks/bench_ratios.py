@@ -30,7 +30,10 @@ noisy machine only such ratios mean anything. Sections:
     and against ``OMP_WAIT_POLICY=PASSIVE``, each in a fresh process (OpenMP
     reads the policy once, when torch loads it), processes alternated.
 
-Runs unchanged on CUDA (``--device auto`` picks it). Prints a table and writes JSON.
+Runs unchanged on CUDA (``--device auto`` picks it). Prints a table and writes
+JSON (every repetition's seconds) and a Markdown copy of the table; the table
+also gives the ratio of each side's fastest repetition, which shows where a
+neighbour disturbed the medians. ``--render FILE.json`` reprints an earlier run.
 """
 
 from __future__ import annotations
@@ -302,56 +305,82 @@ def thread_settings(names, obs_shape, samples: int, repeats: int, device: str) -
 # -- report ------------------------------------------------------------------------------------
 
 
-def pct(x: float) -> str:
-    return f"{100 * x:+.1f}%"
+def pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:+.1f}%"
 
 
-def x(v: float) -> str:
-    return f"{v:.2f}x"
+def x(v: float | None) -> str:
+    return "-" if v is None else f"{v:.2f}x"
 
 
 def met(ok: bool) -> str:
     return "yes" if ok else "NO"
 
 
+COLUMNS = ("", "what", "baseline", "drivefx", "ratio (medians)", "ratio (best reps)", "target", "met")
+
+
+class _Rows:
+    def __init__(self) -> None:
+        self.rows: list[tuple[str, ...]] = []
+
+    def add_row(self, *cells: str) -> None:
+        self.rows.append(tuple(cells))
+
+
 def table(result: dict[str, Any]) -> Table:
-    """One row per ratio: baseline and drivefx medians, median ratio, best-repetition ratio."""
+    """The rich table of :func:`rows`."""
     t = Table(title="drivefx speed ratios (one run; interleaved repetitions)")
-    for col in ("", "what", "baseline", "drivefx", "ratio (medians)", "ratio (best reps)", "target", "met"):
+    for col in COLUMNS:
         t.add_column(col, justify="right" if col in ("baseline", "drivefx") or col.startswith("ratio") else "left")
+    for r in rows(result):
+        t.add_row(*r)
+    return t
+
+
+def markdown(result: dict[str, Any]) -> str:
+    """The same rows as a Markdown table."""
+    lines = ["| " + " | ".join(COLUMNS) + " |", "|" + "---|" * len(COLUMNS)]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") for c in r) + " |" for r in rows(result)]
+    return "\n".join(lines)
+
+
+def rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
+    """One row per ratio: baseline and drivefx medians, median ratio, best-repetition ratio."""
+    t = _Rows()
     a = result.get("harness")
     if a and "skipped" not in a:
         t.add_row("(a)", f"run_trial vs bare SB3 learn ({a['extractor']}, {a['steps']} steps), train s",
                   f"{a['train_seconds']['bare']:.2f}", f"{a['train_seconds']['drivefx']:.2f}",
-                  pct(a["train_overhead"]), pct(a["train_overhead_best"]), "<= +3%",
+                  pct(a["train_overhead"]), pct(a.get("train_overhead_best")), "<= +3%",
                   met(a["train_overhead"] <= 0.03))
         t.add_row("(a)", "  same, wall incl. env + model setup (final eval excluded), s",
                   f"{a['wall_minus_eval_seconds']['bare']:.2f}", f"{a['wall_minus_eval_seconds']['drivefx']:.2f}",
-                  pct(a["wall_minus_eval_overhead"]), pct(a["wall_minus_eval_overhead_best"]), "", "")
+                  pct(a["wall_minus_eval_overhead"]), pct(a.get("wall_minus_eval_overhead_best")), "", "")
     elif a:
         t.add_row("(a)", "run_trial vs bare SB3", "-", "-", "-", "-", "<= +3%", a["skipped"])
     e = result.get("extractor_overhead")
     if e:
         t.add_row("(a)", "PPO update, DrivefxExtractor nature_cnn vs SB3 NatureCNN, obs/s",
                   f"{e['bare_obs_per_s']:.1f}", f"{e['drivefx_obs_per_s']:.1f}", pct(e["overhead"]) + " time",
-                  pct(e["overhead_best"]) + " time", "<= +3%", met(e["overhead"] <= 0.03))
+                  pct(e.get("overhead_best")) + (" time" if "overhead_best" in e else ""), "<= +3%", met(e["overhead"] <= 0.03))
     for r in result.get("speed", []):
         target = r["extractor"] in ("sam_msnet", "nature_cnn", "resnet18", "squeezenet1_1")
         t.add_row("(b)", f"PPO update {r['extractor']}: fp32 vs {r['settings']}, obs/s",
-                  f"{r['off_obs_per_s']:.1f}", f"{r['on_obs_per_s']:.1f}", x(r["ratio"]), x(r["ratio_best"]),
+                  f"{r['off_obs_per_s']:.1f}", f"{r['on_obs_per_s']:.1f}", x(r["ratio"]), x(r.get("ratio_best")),
                   ">= 2x" if target else "-", met(r["ratio"] >= 2) if target else "")
         if "ratio_all" in r:
             t.add_row("(b)", "  fresh processes, + OMP_WAIT_POLICY=PASSIVE, obs/s",
                       f"{r['defaults_obs_per_s']:.1f}", f"{r['all_obs_per_s']:.1f}", x(r["ratio_all"]),
-                      x(r["ratio_all_best"]), ">= 2x" if target else "-",
+                      x(r.get("ratio_all_best")), ">= 2x" if target else "-",
                       met(r["ratio_all"] >= 2) if target else "")
         if "ratio_compile" in r:
             t.add_row("(b)", "  + torch.compile, obs/s", f"{r['off_obs_per_s']:.1f}",
-                      f"{r['on+compile_obs_per_s']:.1f}", x(r["ratio_compile"]), x(r["ratio_compile_best"]), "", "")
+                      f"{r['on+compile_obs_per_s']:.1f}", x(r["ratio_compile"]), x(r.get("ratio_compile_best")), "", "")
     for r in result.get("env", []):
         t.add_row("(c)", f"env steps/s, paper vs stock racetrack-v1, {r['n_envs']} env(s)",
                   f"{r['stock_steps_per_s']:.1f}", f"{r['drivefx_steps_per_s']:.1f}", x(r["ratio"]),
-                  x(r["ratio_best"]), "-", "")
+                  x(r.get("ratio_best")), "-", "")
     d = result.get("end_to_end")
     if d:
         extra = " + PASSIVE" if d.get("omp_passive") else ""
@@ -366,8 +395,8 @@ def table(result: dict[str, Any]) -> Table:
         for k in ("1 thread", "OMP_WAIT_POLICY=PASSIVE"):
             t.add_row("(e)", f"PPO update {r['extractor']} fp32, torch defaults vs {k}, obs/s",
                       f"{r['default obs/s']:.1f}", f"{r[k + ' obs/s']:.1f}", x(r[k + " ratio"]),
-                      x(r[k + " ratio_best"]), "-", "")
-    return t
+                      x(r.get(k + " ratio_best")), "-", "")
+    return t.rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -384,7 +413,13 @@ def main(argv: list[str] | None = None) -> int:
                    help="count OMP_WAIT_POLICY=PASSIVE among the speed options in (b) and (d): it helps "
                         "a lot when other processes compete for the cores and costs ~10%% on an idle machine")
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_ratios.json"))
+    p.add_argument("--render", metavar="JSON", help="only print the table (and Markdown) of an earlier run")
     args = p.parse_args(argv)
+    if args.render:
+        result = json.loads(Path(args.render).read_text(encoding="utf-8"))
+        Console(width=160).print(table(result))
+        print(markdown(result))
+        return 0
 
     dev = resolve_device(args.device)
     device = dev.type if dev.index is None else str(dev)
@@ -425,6 +460,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+    out.with_suffix(".md").write_text(markdown(result) + "\n", encoding="utf-8")
     Console(width=160).print(table(result))
     m = result["machine"]
     print(f"device {m['device']} ({m['device_name']}), torch {m['torch']}, {m['threads']} threads, "
