@@ -6,26 +6,17 @@ line and exit with status 2; a traceback means a bug.
 
 from __future__ import annotations
 
-import importlib
 import sys
 
 import click
 
 from drivefx_core import __version__
+from drivefx_core.cli.bench import bench_command
+from drivefx_core.cli.extractors import describe_command, list_extractors_command, plugins_command
+from drivefx_core.cli.report import report_command
+from drivefx_core.cli.scenarios import scenarios_command
+from drivefx_core.cli.study import compare_command, evaluate_command, train_command
 from drivefx_core.errors import DrivefxError
-
-# (module, attribute) of every sub-command; a module that is not there yet is skipped.
-COMMANDS = [
-    ("drivefx_core.cli.extractors", "list_extractors_command"),
-    ("drivefx_core.cli.extractors", "describe_command"),
-    ("drivefx_core.cli.extractors", "plugins_command"),
-    ("drivefx_core.cli.scenarios", "scenarios_command"),
-    ("drivefx_core.cli.study", "train_command"),
-    ("drivefx_core.cli.study", "compare_command"),
-    ("drivefx_core.cli.study", "evaluate_command"),
-    ("drivefx_core.cli.report", "report_command"),
-    ("drivefx_core.cli.bench", "bench_command"),
-]
 
 
 class DrivefxGroup(click.Group):
@@ -48,14 +39,11 @@ def cli() -> None:
     """Compare CNN feature extractors for PPO driving agents on highway-env."""
 
 
-for _module, _attr in COMMANDS:
-    try:
-        _cmd = getattr(importlib.import_module(_module), _attr)
-    except ModuleNotFoundError as _exc:
-        if _exc.name != _module:
-            raise
-        continue
-    cli.add_command(_cmd)
+for _command in (
+    list_extractors_command, describe_command, plugins_command, scenarios_command,
+    train_command, compare_command, evaluate_command, report_command, bench_command,
+):
+    cli.add_command(_command)
 
 
 if __name__ == "__main__":
