@@ -38,6 +38,40 @@ DEFAULTS: dict[str, Any] = {
 SAM_KERNEL = 7  # CBAM's spatial attention kernel
 
 
+class _ChannelMeanMax(torch.autograd.Function):
+    """``cat([x.mean(1, keepdim=True), x.max(1, keepdim=True).values], 1)`` with a fused backward.
+
+    Same forward values and the same gradient as autograd's (the mean's share
+    ``g_mean / C`` everywhere plus ``g_max`` at the index ``max`` picked), but the
+    backward writes one full-size tensor instead of zeros + scatter + two adds:
+    the memory-bound part of the block's backward, in fp32 and in bf16 alike.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        mx, idx = x.max(dim=1, keepdim=True)
+        ctx.save_for_backward(idx)
+        ctx.shape = x.shape
+        # NHWC storage: scatter along the innermost (channel) dim of the permuted view;
+        # scatter_add_ into a channels_last tensor along dim 1 would copy it first.
+        ctx.nhwc = not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+        return torch.cat([x.mean(dim=1, keepdim=True), mx], dim=1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:
+        (idx,) = ctx.saved_tensors
+        b, c, h, w = ctx.shape
+        g_mean, g_max = g[:, :1] / c, g[:, 1:]
+        if ctx.nhwc:
+            grad = torch.empty((b, h, w, c), dtype=g.dtype, device=g.device)
+            grad.copy_(g_mean.permute(0, 2, 3, 1).expand(b, h, w, c))
+            grad.scatter_add_(3, idx.permute(0, 2, 3, 1).contiguous(), g_max.permute(0, 2, 3, 1).contiguous())
+            return grad.permute(0, 3, 1, 2)  # (B, C, H, W), channels_last
+        grad = torch.empty((b, c, h, w), dtype=g.dtype, device=g.device)
+        grad.copy_(g_mean.expand(b, c, h, w))
+        return grad.scatter_add_(1, idx.contiguous(), g_max.contiguous())
+
 
 class SpatialAttention(nn.Module):
     """CBAM's spatial attention module (Woo et al. 2018), the paper's SAM.
@@ -53,8 +87,9 @@ class SpatialAttention(nn.Module):
         self.conv = nn.Conv2d(2, 1, kernel_size, padding=kernel_size // 2, bias=True)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # max() as CBAM's code (torch.max(x, 1)[0]); its backward is cheaper than amax()'s
-        pooled = torch.cat([x.mean(dim=1, keepdim=True), x.max(dim=1, keepdim=True).values], dim=1)
+        # [mean_c(x); max_c(x)]; max() as CBAM's code (torch.max(x, 1)[0]), gradient
+        # to the index max() picks. One fused backward (see _ChannelMeanMax).
+        pooled = _ChannelMeanMax.apply(x)
         # Layout hint only: oneDNN runs this 2->1 channel conv ~5x faster (forward and
         # backward) in channels_last than in NCHW on CPU; the values are the same.
         pooled = pooled.contiguous(memory_format=torch.channels_last)
@@ -79,7 +114,9 @@ class SamBlock(nn.Module):
         f = self.conv(x)
         if self.sam is not None:
             f = f * (1.0 + self.sam(f))  # = f + f * a, one pass over f instead of two
-        return self.pool(self.act(f))
+        # relu and a max-pool commute (relu is monotone; equal values and gradients):
+        # relu on the 4x smaller pooled map saves a full-size pass forward and backward.
+        return self.act(self.pool(f))
 
 
 class SamMsNet(nn.Module):

@@ -76,6 +76,48 @@ def test_sam_block_math_residual_then_relu_then_pool():
     torch.testing.assert_close(plain(x), F.max_pool2d(torch.relu(plain.conv(x)), 2))
 
 
+def _reference_block(block, x):
+    """The paper's formula in plain autograd ops: maxpool(relu(f + f * a))."""
+    f = F.conv2d(x, block.conv.weight, block.conv.bias, padding="same")
+    pooled = torch.cat([f.mean(1, keepdim=True), f.max(1, keepdim=True).values], 1)
+    a = torch.sigmoid(F.conv2d(pooled, block.sam.conv.weight, block.sam.conv.bias, padding=3))
+    return F.max_pool2d(torch.relu(f + f * a), 2)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_sam_block_optimised_equals_reference_formula_and_gradients(channels_last):
+    torch.manual_seed(0)
+    block = SamBlock(3, 6, kernel_size=3, use_sam=True).double()
+    x = torch.randn(2, 3, 14, 12, dtype=torch.float64)
+    if channels_last:
+        block = block.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    g = torch.randn(2, 6, 7, 6, dtype=torch.float64)
+    params = [x, *block.parameters()]
+    out = block(x)
+    grads = torch.autograd.grad(out, params, g)
+    ref = _reference_block(block, x)
+    ref_grads = torch.autograd.grad(ref, params, g)
+    torch.testing.assert_close(out, ref)
+    for got, want in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(got, want)
+    # and in float32 (the default), same tolerance as any float reordering
+    block32, x32 = block.float(), x.detach().float().requires_grad_(True)
+    out32 = block32(x32)
+    torch.testing.assert_close(out32, _reference_block(block32, x32))
+    (gx,) = torch.autograd.grad(out32, x32, g.float())
+    (rgx,) = torch.autograd.grad(_reference_block(block32, x32), x32, g.float())
+    torch.testing.assert_close(gx, rgx)
+
+
+def test_sam_channel_pool_gradcheck():
+    x = torch.randn(2, 4, 5, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(sam_msnet._ChannelMeanMax.apply, (x,))
+    xc = torch.randn(2, 4, 5, 3, dtype=torch.float64).contiguous(memory_format=torch.channels_last)
+    assert torch.autograd.gradcheck(sam_msnet._ChannelMeanMax.apply, (xc.requires_grad_(True),))
+
+
 def test_sam_msnet_variants_registered_with_expected_options():
     reg = get_registry()
     for name in SAM_NAMES:
