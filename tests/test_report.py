@@ -20,34 +20,11 @@ import scipy.stats
 from click.testing import CliRunner
 from PIL import Image
 
-from drivefx_core.config import parse_value
 from drivefx_core.study import compare
+from tests.test_study import EXTRACTORS, STEPS, _overrides, _set_args
 
-SETS = [
-    "ppo.n_steps=64",
-    "ppo.n_epochs=2",
-    "eval.episodes=2",
-    "eval.freq=64",
-    "eval.periodic_episodes=1",
-    "env.config.duration=5",
-    "env.config.observation.observation_shape=[64, 64]",
-    "train.checkpoint_freq=64",
-    "train.torch_threads=1",
-    "extractor.features_dim=32",
-    "extractors.sam_msnet.widths=[4, 8, 8]",
-    "extractors.sam_msnet.hidden=[32]",
-]
-STEPS = 192
-EXTRACTORS = ["nature_cnn", "sam_msnet"]
+# the tiny-but-real settings of the study tests
 SEEDS = (0, 1)
-
-
-def _overrides() -> dict:
-    return {k: parse_value(v) for k, _, v in (s.partition("=") for s in SETS)}
-
-
-def _set_args() -> list[str]:
-    return [a for s in SETS for a in ("--set", s)]
 
 
 @pytest.fixture(scope="module")

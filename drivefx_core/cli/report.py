@@ -4,19 +4,7 @@ from __future__ import annotations
 
 import click
 
-from drivefx_core.errors import ConfigError
-
-
-def _positive(value: str | None, what: str) -> int | None:
-    if value is None:
-        return None
-    try:
-        n = int(str(value).replace("_", ""))
-    except ValueError:
-        raise ConfigError(f"{what} must be a positive integer, got {value!r}.") from None
-    if n < 1:
-        raise ConfigError(f"{what} must be a positive integer, got {value!r}.")
-    return n
+from drivefx_core.cli.study import positive_int
 
 
 @click.command("report")
@@ -37,7 +25,7 @@ def report_command(study, out, no_media, reps):
     from drivefx_core.report import build_report
     from drivefx_core.report.stats import DEFAULT_REPS
 
-    n = _positive(reps, "--reps") or DEFAULT_REPS
+    n = positive_int(reps, "--reps") or DEFAULT_REPS
     rep = build_report(study, out, media=not no_media, reps=n,
                        log=lambda msg: click.echo(f"  {msg}", err=True))
     for w in rep.warnings:

@@ -17,7 +17,7 @@ from drivefx_core.errors import ConfigError, DrivefxError
 _SET_HELP = "Override one config key, e.g. --set ppo.learning_rate=1e-4 (repeatable; docs/configuration.md)."
 
 
-def _int(value: str | None, what: str) -> int | None:
+def positive_int(value: str | None, what: str) -> int | None:
     """Parse an integer option ourselves, so a bad value is a one-line error."""
     if value is None:
         return None
@@ -86,7 +86,7 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
     from drivefx_core.trial import is_done, run_trial
 
     spec = plan_train(
-        extractor, steps=_int(steps, "--steps"), seed=_seed(seed), scenario=scenario, out=out,
+        extractor, steps=positive_int(steps, "--steps"), seed=_seed(seed), scenario=scenario, out=out,
         config=config_file, sets=sets, command=sys.argv, progress=progress,
     )
     _echo_notices(spec.notices)
@@ -139,7 +139,7 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
     executor = make_executor(executor_name, address=address, cpus_per_trial=cpus_per_trial,
                              gpus_per_trial=gpus_per_trial, progress=progress)
     plan = plan_study(
-        list(extractors) or None, steps=_int(steps, "--steps"), seeds=_int(seeds, "--seeds"),
+        list(extractors) or None, steps=positive_int(steps, "--steps"), seeds=positive_int(seeds, "--seeds"),
         scenario=scenario, out=out, config=config_file, sets=sets, pretrained=pretrained,
         command=sys.argv, progress=progress,
     )
@@ -179,7 +179,7 @@ def evaluate_command(run, episodes, out):
 
     from drivefx_core.study import evaluate_run
 
-    ev = evaluate_run(run, episodes=_int(episodes, "--episodes"), out=out)
+    ev = evaluate_run(run, episodes=positive_int(episodes, "--episodes"), out=out)
     table = Table(title=f"{run}: {ev.n_episodes} episodes of {ev.scenario} (deterministic)")
     for h in ("seed", "steps", "survival s", "return", "end"):
         table.add_column(h, justify="right")
