@@ -104,7 +104,16 @@ class Scenario:
     config: Mapping[str, Any] = field(compare=False, hash=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "config", _freeze(self.config))
+        # keys every scenario shares, derived from the fields so they cannot disagree
+        duration = int(self.duration_s) if float(self.duration_s).is_integer() else self.duration_s
+        common = {
+            "simulation_frequency": self.simulation_frequency,
+            "policy_frequency": self.policy_frequency,
+            "duration": duration,
+            "terminate_off_road": True,
+            "fast_render": FAST_RENDER,
+        }
+        object.__setattr__(self, "config", _freeze({**common, **self.config}))
 
     @property
     def max_episode_steps(self) -> int:
@@ -169,17 +178,12 @@ _SCENARIOS: dict[str, Scenario] = {
             config={
                 "observation": _observation((0.5, 0.5)),
                 "action": dict(_STEERING_ONLY),
-                "simulation_frequency": SIMULATION_FREQUENCY,
-                "policy_frequency": POLICY_FREQUENCY,
-                "duration": 300,
                 "collision_reward": -1.0,
                 "off_road_reward": -1.0,
                 "lane_centering_cost": 4.0,
                 "lane_centering_reward": 2.0,
                 "action_reward": -0.3,
                 "opponents_range": [1, 5],
-                "terminate_off_road": True,
-                "fast_render": FAST_RENDER,
             },
         ),
         Scenario(
@@ -197,11 +201,6 @@ _SCENARIOS: dict[str, Scenario] = {
             config={
                 "observation": _observation((0.3, 0.5)),
                 "action": dict(_STEERING_ONLY),
-                "simulation_frequency": SIMULATION_FREQUENCY,
-                "policy_frequency": POLICY_FREQUENCY,
-                "duration": 30,
-                "terminate_off_road": True,
-                "fast_render": FAST_RENDER,
             },
         ),
         Scenario(
@@ -219,11 +218,6 @@ _SCENARIOS: dict[str, Scenario] = {
             config={
                 "observation": _observation((0.3, 0.5)),
                 "action": dict(_STEERING_ONLY),
-                "simulation_frequency": SIMULATION_FREQUENCY,
-                "policy_frequency": POLICY_FREQUENCY,
-                "duration": 20,
-                "terminate_off_road": True,
-                "fast_render": FAST_RENDER,
             },
         ),
         Scenario(
@@ -247,11 +241,6 @@ _SCENARIOS: dict[str, Scenario] = {
                     "lateral": True,
                     "speed_range": [0.0, 16.0],
                 },
-                "simulation_frequency": SIMULATION_FREQUENCY,
-                "policy_frequency": POLICY_FREQUENCY,
-                "duration": 11,
-                "terminate_off_road": True,
-                "fast_render": FAST_RENDER,
             },
         ),
         Scenario(
@@ -275,11 +264,6 @@ _SCENARIOS: dict[str, Scenario] = {
                     "lateral": True,
                     "speed_range": [0.0, 12.0],
                 },
-                "simulation_frequency": SIMULATION_FREQUENCY,
-                "policy_frequency": POLICY_FREQUENCY,
-                "duration": 13,
-                "terminate_off_road": True,
-                "fast_render": FAST_RENDER,
             },
         ),
     ]
