@@ -48,6 +48,11 @@ from highway_env.envs.roundabout_env import RoundaboutEnv  # noqa: E402
 from highway_env.vehicle.behavior import IDMVehicle  # noqa: E402
 from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle  # noqa: E402
 
+from drivefx_core.scenarios.fast_lanes import (  # noqa: E402
+    FAST_LANES_KEY,
+    fast_lanes_enabled,
+    install_fast_lanes,
+)
 from drivefx_core.scenarios.fast_render import (  # noqa: E402
     FAST_RENDER_KEY,
     fast_render_enabled,
@@ -66,7 +71,14 @@ PAPER_REWARD = {
 
 #: Config keys drivefx adds on top of highway-env's.
 DRIVEFX_CONFIG_KEYS = frozenset(
-    {"duration", "terminate_off_road", "off_road_reward", "opponents_range", FAST_RENDER_KEY}
+    {
+        "duration",
+        "terminate_off_road",
+        "off_road_reward",
+        "opponents_range",
+        FAST_RENDER_KEY,
+        FAST_LANES_KEY,
+    }
 )
 
 OBSERVATION_KEYS = frozenset(
@@ -241,6 +253,8 @@ class DrivefxEnvMixin:
 
     def _reset(self) -> None:
         super()._reset()  # type: ignore[misc]
+        if fast_lanes_enabled(self.config):  # same answers as stock: installing after the
+            install_fast_lanes(self.road)  # vehicles are placed changes nothing
         self.n_opponents = len([v for v in self.road.vehicles if v not in self.controlled_vehicles])
         self._paint_vehicles()
 

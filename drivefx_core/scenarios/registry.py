@@ -33,6 +33,10 @@ OBSERVATION_SCALING = 2.5
 #: highway-env drawing, ~2x the env steps/s); config key ``fast_render``.
 FAST_RENDER = True
 
+#: Find each vehicle's lane with drivefx_core.scenarios.fast_lanes (same answers as
+#: stock highway-env, fewer distance evaluations); config key ``fast_lanes``.
+FAST_LANES = True
+
 SIMULATION_FREQUENCY = 15  # Hz, highway-env's default
 POLICY_FREQUENCY = 5  # decisions per second, racetrack's default: one step = 0.2 s
 
@@ -112,6 +116,7 @@ class Scenario:
             "duration": duration,
             "terminate_off_road": True,
             "fast_render": FAST_RENDER,
+            "fast_lanes": FAST_LANES,
         }
         object.__setattr__(self, "config", _freeze({**common, **self.config}))
 
