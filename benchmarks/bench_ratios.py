@@ -60,9 +60,9 @@ from drivefx_core import bench, policy_kwargs  # noqa: E402
 from drivefx_core.speed import (  # noqa: E402
     interleaved,
     machine_info,
+    policy_speed_kwargs,
     resolve_device,
     resolve_speed,
-    speed_kwargs,
 )
 
 #: Process environments of the fresh-process comparisons: SB3 as it comes, and drivefx's
@@ -181,15 +181,16 @@ def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, reca
     rows = []
     for name in names:
         log(f"(b) calibrating {name}")
-        s = resolve_speed(name, obs_shape, "auto", "auto", device, recalibrate=recalibrate)
+        s = resolve_speed(name, obs_shape, "auto", "auto", device, recalibrate=recalibrate,
+                          fused_adam="auto")
         fns = {
             "off": bench.ppo_update_fn(obs_shape, policy_kwargs(name), samples=samples, device=device)[0],
-            "on": bench.ppo_update_fn(obs_shape, policy_kwargs(name, **speed_kwargs(s)),
+            "on": bench.ppo_update_fn(obs_shape, policy_kwargs(name, **policy_speed_kwargs(s)),
                                       samples=samples, device=device)[0],
         }
         if compile_too:
             fns["on+compile"] = bench.ppo_update_fn(
-                obs_shape, policy_kwargs(name, **{**speed_kwargs(s), "compile": True}),
+                obs_shape, policy_kwargs(name, **{**policy_speed_kwargs(s), "compile": True}),
                 samples=samples, device=device)[0]
         log(f"(b) PPO update {name}: off vs {s['label']}")
         times = interleaved(fns, repeats, device, warmup=1)
@@ -252,7 +253,7 @@ def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str,
                passive: bool) -> dict[str, Any]:
     rows = []
     for i, name in enumerate(names):
-        s = resolve_speed(name, obs_shape, "auto", "auto", device)  # cached by (b)
+        s = resolve_speed(name, obs_shape, "auto", "auto", device, fused_adam="auto")  # cached by (b)
         runs = {}
         order = ("defaults", "speed") if i % 2 == 0 else ("speed", "defaults")
         for which in order:

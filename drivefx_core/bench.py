@@ -51,6 +51,7 @@ from drivefx_core.errors import UnknownExtractorError
 from drivefx_core.speed import (
     SPEED_DEFAULTS,
     interleaved,
+    policy_speed_kwargs,
     resolve_device,
     speed_kwargs,
     synchronize,
@@ -435,7 +436,7 @@ def ppo_throughput(
 
     dev = resolve_device(device)
     n_steps = max(2, rollout // n_envs)
-    skw = speed_kwargs(speed) if speed else {}
+    skw = policy_speed_kwargs(speed) if speed else {}
     venv = make_bench_vec_env(scenario, n_envs, seed, config=env_config)
     try:
         model = PPO(
@@ -597,7 +598,7 @@ def ppo_in_subprocess(
     if "device" in kwargs:
         kwargs["device"] = str(resolve_device(kwargs["device"]))
     if kwargs.get("speed"):
-        kwargs["speed"] = speed_kwargs(kwargs["speed"]) | {"label": kwargs["speed"].get("label")}
+        kwargs["speed"] = policy_speed_kwargs(kwargs["speed"]) | {"label": kwargs["speed"].get("label")}
     args = {"extractor": extractor, "scenario": scenario, "threads": threads, **kwargs}
     return _run_worker("ppo-worker", args, env, timeout)
 
@@ -620,7 +621,7 @@ def update_in_subprocess(
     OpenMP reads once when torch loads it.
     """
     args = {"extractor": extractor, "obs_shape": list(obs_shape), "samples": samples, "repeats": repeats,
-            "device": str(resolve_device(device)), "speed": speed_kwargs(speed) if speed else {},
+            "device": str(resolve_device(device)), "speed": policy_speed_kwargs(speed) if speed else {},
             "threads": threads}
     return _run_worker("update-worker", args, env, timeout)
 

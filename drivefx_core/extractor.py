@@ -41,10 +41,11 @@ DEFAULT_FEATURES_DIM = 256
 DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": [64, 64], "vf": [64, 64]}
 
 # Options handled by core for every extractor; the rest go to the spec's factory.
-# precision / channels_last / compile are the speed options (drivefx_core.speed).
+# precision / channels_last / compile are the extractor's speed options (drivefx_core.speed);
+# fused_adam is the optimizer's (drivefx_core.optim), taken by policy_kwargs.
 CORE_OPTIONS = (
     "features_dim", "pretrained", "weights", "norm", "resize",
-    "precision", "channels_last", "compile",
+    "precision", "channels_last", "compile", "fused_adam",
 )
 
 _loading_saved_model = contextvars.ContextVar("drivefx_loading_saved_model", default=False)
@@ -300,6 +301,9 @@ def policy_kwargs(
     *,
     features_dim: int = DEFAULT_FEATURES_DIM,
     net_arch: Any = None,
+    fused_adam: bool | str = False,
+    obs_shape: Any = (1, 150, 150),
+    device: Any = "auto",
     **extractor_kwargs: Any,
 ) -> dict[str, Any]:
     """``policy_kwargs`` for SB3 (PPO, A2C...) that plug in a drivefx extractor.
@@ -307,16 +311,33 @@ def policy_kwargs(
     Validates the name and the options now, so mistakes surface before any
     environment or model is built. Policy and value heads are pinned to
     ``net_arch`` (default ``dict(pi=[64, 64], vf=[64, 64])``) for every extractor.
+    ``fused_adam`` (False: SB3's Adam; True; "auto": measured, see
+    :mod:`drivefx_core.optim`) sets the optimizer; ``obs_shape`` and ``device``
+    (PPO's) are only used to measure "auto".
     """
+    from drivefx_core.optim import check_fused_adam, optimizer_kwargs, resolve_fused_adam
+
     spec = get_registry().get(extractor)
+    check_fused_adam(fused_adam)
     split_options(spec, dict(extractor_kwargs, features_dim=features_dim))
-    return {
+    out = {
         "features_extractor_class": DrivefxExtractor,
         "features_extractor_kwargs": dict(
             extractor=spec.name, features_dim=features_dim, **extractor_kwargs
         ),
         "net_arch": dict(DEFAULT_NET_ARCH) if net_arch is None else net_arch,
     }
+    if fused_adam == "auto":
+        measure_kw = {k: v for k, v in extractor_kwargs.items()
+                      if k not in ("precision", "channels_last", "compile")}
+        fused_adam, _ = resolve_fused_adam(
+            "auto", spec.name, obs_shape, device,
+            dict(measure_kw, features_dim=features_dim),
+        )
+    opt = optimizer_kwargs(bool(fused_adam))
+    if opt is not None:
+        out["optimizer_kwargs"] = opt
+    return out
 
 
 def build_extractor(

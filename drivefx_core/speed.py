@@ -244,6 +244,11 @@ def speed_kwargs(settings: Mapping[str, Any]) -> dict[str, Any]:
     return {k: settings[k] for k in SPEED_DEFAULTS}
 
 
+def policy_speed_kwargs(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """:func:`speed_kwargs` plus the optimizer's ``fused_adam``: all of it for ``policy_kwargs``."""
+    return {**speed_kwargs(settings), "fused_adam": bool(settings.get("fused_adam", False))}
+
+
 def is_default(settings: Mapping[str, Any]) -> bool:
     return all(settings.get(k, v) == v for k, v in SPEED_DEFAULTS.items())
 
@@ -464,6 +469,7 @@ def resolve_speed(
     repeats: int | None = None,
     use_cache: bool = True,
     recalibrate: bool = False,
+    fused_adam: bool | str = False,
 ) -> dict[str, Any]:
     """The concrete speed settings for ``extractor`` on ``device``, as a JSON-able dict.
 
@@ -481,7 +487,10 @@ def resolve_speed(
     ``"bf16 autocast in the extractor, fp32 output"``); ``source``
     (``explicit`` | ``cache`` | ``calibrated`` | ``only-candidate``);
     ``calibration`` (timings, or None); ``cache_file``; and
-    :func:`machine_info` (device, torch, cpu_capability, bf16_supported, threads...).
+    :func:`machine_info` (device, torch, cpu_capability, bf16_supported, threads...);
+    ``fused_adam`` (the optimizer option, concrete) and ``optimizer`` (how it was
+    decided, :func:`drivefx_core.optim.resolve_fused_adam`): pass
+    :func:`policy_speed_kwargs` of the result to ``policy_kwargs`` for all of them.
     """
     from drivefx_core.registry import get_registry
 
@@ -513,13 +522,20 @@ def resolve_speed(
         prec, cl = cands[0]
         if "auto" in (precision, channels_last):
             source = "only-candidate"
+    from drivefx_core.optim import resolve_fused_adam
+
+    fused, optimizer = resolve_fused_adam(
+        fused_adam, name, obs_shape, dev, extractor_kwargs, use_cache=use_cache and not recalibrate
+    )
     return {
         "extractor": name,
         "obs_shape": [int(s) for s in obs_shape],
         "precision": prec,
         "channels_last": cl,
         "compile": bool(compile),
-        "label": label(prec, cl, compile),
+        "fused_adam": fused,
+        "optimizer": optimizer,
+        "label": label(prec, cl, compile) + ("+fused_adam" if fused else ""),
         "numerics": "bf16 autocast in the extractor, fp32 output" if prec == "bf16" else "fp32",
         "requested": requested,
         "source": source,
@@ -541,6 +557,7 @@ __all__ = [
     "cpu_capability",
     "interleaved",
     "machine_info",
+    "policy_speed_kwargs",
     "resolve_device",
     "resolve_speed",
     "set_threads",

@@ -481,7 +481,8 @@ class _TrialRun:
             vec_env.seed(env_seed)
             return model, int(model.num_timesteps), float(meta.get("train_seconds", 0.0))
         set_random_seed(spec.seed)
-        pk = policy_kwargs(spec.extractor, net_arch=cfg.net_arch(), **dict(spec.extractor_kwargs))
+        pk = policy_kwargs(spec.extractor, net_arch=cfg.net_arch(), device=cfg.ppo.device,
+                           obs_shape=vec_env.observation_space.shape, **dict(spec.extractor_kwargs))
         model = PPO("CnnPolicy", vec_env, policy_kwargs=pk, seed=spec.seed, verbose=0, **cfg.ppo_kwargs())
         vec_env.seed(env_seed)  # PPO(seed=...) re-seeded the envs with seed + i
         return model, None, 0.0
@@ -545,7 +546,8 @@ class _TrialRun:
                 self.clock = clock = Clock(before)
                 # what the speed options resolved to ("auto" is measured here, once):
                 # they change numerics, so every attempt records them
-                speed = model.policy.features_extractor.resolve_speed()
+                speed = dict(model.policy.features_extractor.resolve_speed())
+                speed["fused_adam"] = bool(model.policy.optimizer.defaults.get("fused"))
                 self.write_status(phase="training", resumed_from=resumed_from,
                                   timesteps=int(model.num_timesteps), speed=speed)
                 logger = configure(str(self.out), ["csv", "tensorboard"])

@@ -38,39 +38,55 @@ DEFAULTS: dict[str, Any] = {
 SAM_KERNEL = 7  # CBAM's spatial attention kernel
 
 
+def _channel_mean(x: torch.Tensor) -> torch.Tensor:
+    """``x.mean(1, keepdim=True)``, without ``mean``'s full-size float32 copy for bf16 inputs.
+
+    For bf16, ``mean`` first copies the whole tensor to float32 (~8x the time of
+    the reduction itself here). ``sum`` accumulates bf16 in float32 without that
+    copy and rounds once; dividing by a power of two is exact, so for the block
+    widths 8, 16, 32... the result is bit-identical to ``mean`` (tested).
+    """
+    c = x.shape[1]
+    if x.dtype is torch.bfloat16 and c & (c - 1) == 0:
+        return x.sum(dim=1, keepdim=True) / c
+    return x.mean(dim=1, keepdim=True)
+
+
 class _ChannelMeanMax(torch.autograd.Function):
-    """``cat([x.mean(1, keepdim=True), x.max(1, keepdim=True).values], 1)`` with a fused backward.
+    """``cat([x.mean(1, keepdim=True), x.max(1, keepdim=True).values], 1)`` with a lean backward.
 
     Same forward values and the same gradient as autograd's (the mean's share
-    ``g_mean / C`` everywhere plus ``g_max`` at the index ``max`` picked), but the
-    backward writes one full-size tensor instead of zeros + scatter + two adds:
-    the memory-bound part of the block's backward, in fp32 and in bf16 alike.
+    ``g_mean / C`` everywhere plus ``g_max`` at the first channel holding the
+    maximum, the index ``max(dim)`` returns), computed with cheap kernels:
+    ``amax`` instead of ``max(dim)`` with indices (~13x faster on CPU), and a
+    backward that writes the gradient channel by channel with ``where`` instead
+    of zeros + ``scatter_add_`` (which copies the full tensor twice). It saves
+    ``x`` (already saved by the block's multiplication) and the max map.
+    NaN inputs give NaN outputs either way; their gradient route may differ.
     """
 
     @staticmethod
     def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
-        mx, idx = x.max(dim=1, keepdim=True)
-        ctx.save_for_backward(idx)
-        ctx.shape = x.shape
-        # NHWC storage: scatter along the innermost (channel) dim of the permuted view;
-        # scatter_add_ into a channels_last tensor along dim 1 would copy it first.
-        ctx.nhwc = not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
-        return torch.cat([x.mean(dim=1, keepdim=True), mx], dim=1)
+        mx = x.amax(dim=1, keepdim=True)
+        ctx.save_for_backward(x, mx)
+        return torch.cat([_channel_mean(x), mx], dim=1)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:
-        (idx,) = ctx.saved_tensors
-        b, c, h, w = ctx.shape
-        g_mean, g_max = g[:, :1] / c, g[:, 1:]
-        if ctx.nhwc:
-            grad = torch.empty((b, h, w, c), dtype=g.dtype, device=g.device)
-            grad.copy_(g_mean.permute(0, 2, 3, 1).expand(b, h, w, c))
-            grad.scatter_add_(3, idx.permute(0, 2, 3, 1).contiguous(), g_max.permute(0, 2, 3, 1).contiguous())
-            return grad.permute(0, 3, 1, 2)  # (B, C, H, W), channels_last
-        grad = torch.empty((b, c, h, w), dtype=g.dtype, device=g.device)
-        grad.copy_(g_mean.expand(b, c, h, w))
-        return grad.scatter_add_(1, idx.contiguous(), g_max.contiguous())
+        x, mx = ctx.saved_tensors
+        c = x.shape[1]
+        g_mean = g[:, :1] / c
+        g_both = g_mean + g[:, 1:]
+        grad = torch.empty_like(x)  # keeps x's memory format
+        taken = None
+        for k in range(c):  # first channel equal to the max gets g_max, as max(dim)'s index
+            hit = x[:, k : k + 1] == mx
+            if taken is not None:
+                hit &= ~taken
+            grad[:, k : k + 1] = torch.where(hit, g_both, g_mean)
+            taken = hit if taken is None else taken | hit
+        return grad
 
 
 class SpatialAttention(nn.Module):

@@ -265,8 +265,9 @@ def _ppo(**speed):
 def test_ppo_with_channels_last_and_bf16_saves_and_loads(tmp_path):
     from stable_baselines3 import PPO
 
-    model = _ppo(precision="bf16", channels_last=True)  # ortho_init ran on NCHW weights
+    model = _ppo(precision="bf16", channels_last=True, fused_adam=True)  # ortho_init on NCHW
     model.learn(128)
+    assert model.policy.optimizer.defaults["fused"] is True
     ext = model.policy.features_extractor
     assert ext.speed_settings["label"] == "bf16+channels_last"
     assert ext.backbone[0].weight.is_contiguous(memory_format=torch.channels_last)
@@ -277,13 +278,60 @@ def test_ppo_with_channels_last_and_bf16_saves_and_loads(tmp_path):
     a2, _ = loaded.predict(obs, deterministic=True)
     np.testing.assert_allclose(a1, a2, atol=1e-5)
     assert loaded.policy.features_extractor.speed_request["precision"] == "bf16"
+    assert loaded.policy.optimizer.defaults["fused"] is True
+    assert loaded.policy.optimizer.defaults["eps"] == 1e-5
+
+
+# -- the optimizer option (fused Adam) -------------------------------------------------------
+
+
+def test_fused_adam_keeps_sb3_adam_settings_and_is_off_by_default():
+    plain, fused = _ppo(), _ppo(fused_adam=True)
+    assert not plain.policy.optimizer.defaults.get("fused")
+    assert fused.policy.optimizer.defaults["fused"] is True
+    for model in (plain, fused):  # SB3's eps survives handing SB3 optimizer_kwargs
+        assert model.policy.optimizer.defaults["eps"] == 1e-5
+        assert isinstance(model.policy.optimizer, torch.optim.Adam)
+    assert "optimizer_kwargs" not in policy_kwargs("nature_cnn")
+    with pytest.raises(ConfigError, match="fused_adam"):
+        policy_kwargs("nature_cnn", fused_adam="yes")
+
+
+def test_fused_adam_takes_the_same_steps_as_sb3_adam():
+    """Same update up to float rounding: one optimizer step on the same grads, both ways."""
+    plain, fused = _ppo(), _ppo(fused_adam=True)
+    fused.policy.load_state_dict(plain.policy.state_dict())
+    torch.manual_seed(1)
+    grads = [torch.randn_like(p) for p in plain.policy.parameters()]
+    for model in (plain, fused):
+        for p, g in zip(model.policy.parameters(), grads, strict=True):
+            p.grad = g.clone()
+        model.policy.optimizer.step()
+    for a, b in zip(plain.policy.parameters(), fused.policy.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+def test_fused_adam_auto_measures_once_then_uses_the_cache(cache_dir):
+    first = resolve_speed("nature_cnn", (1, 64, 64), device="cpu", fused_adam="auto")
+    opt = first["optimizer"]
+    assert opt["source"] == "measured" and first["fused_adam"] is opt["fused_adam"]
+    times = opt["measurement"]["seconds"]
+    assert len(times["loop"]) == len(times["fused"]) >= 3 and all(t > 0 for t in times["loop"])
+    again = resolve_speed("nature_cnn", (1, 64, 64), device="cpu", fused_adam="auto")
+    assert again["optimizer"]["source"] == "cache" and again["fused_adam"] is first["fused_adam"]
+    assert again["label"].endswith("+fused_adam") is first["fused_adam"]
+    explicit = resolve_speed("nature_cnn", (1, 64, 64), device="cpu", fused_adam=True)
+    assert explicit["optimizer"]["source"] == "explicit" and explicit["fused_adam"] is True
+    assert speed_mod.policy_speed_kwargs(explicit)["fused_adam"] is True
 
 
 def test_bf16_channels_last_learns_what_fp32_learns():
-    """PPO + nature_cnn reaches the same accuracy on the bar task in fp32 and in bf16 + channels_last."""
+    """PPO + nature_cnn reaches the same accuracy on the bar task in fp32 and with every
+    speed option that changes numerics (bf16 + channels_last + fused Adam)."""
     results = {}
+    fast = {"precision": "bf16", "channels_last": True, "fused_adam": True}
     with speed_mod.threads(1):  # fast and steady on a shared 2-core machine
-        for name, speed in (("fp32", {}), ("bf16", {"precision": "bf16", "channels_last": True})):
+        for name, speed in (("fp32", {}), ("bf16", fast)):
             model = _ppo(**speed)
             before = accuracy(model)
             model.learn(512)

@@ -9,11 +9,14 @@ from tests.test_study import STEPS, _overrides
 
 
 def test_trial_records_resolved_speed_settings(tmp_path):
-    overrides = {**_overrides(), "extractor.precision": "bf16", "extractor.channels_last": True}
+    overrides = {**_overrides(), "extractor.precision": "bf16", "extractor.channels_last": True,
+                 "extractor.fused_adam": True}
     result = train("nature_cnn", steps=STEPS, seed=0, scenario="paper", out=tmp_path / "t", overrides=overrides)
     assert result.state == "done"
     config = json.loads((tmp_path / "t" / "config.json").read_text())
     assert config["extractor_kwargs"]["precision"] == "bf16"
+    assert config["extractor_kwargs"]["fused_adam"] is True
     speed = json.loads((tmp_path / "t" / "status.json").read_text())["speed"]
     assert (speed["precision"], speed["channels_last"]) == ("bf16", True)
     assert "bf16" in speed["numerics"]
+    assert speed["fused_adam"] is True
