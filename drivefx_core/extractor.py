@@ -48,6 +48,35 @@ CORE_OPTIONS = (
     "precision", "channels_last", "compile", "fused_adam",
 )
 
+class _FlattenKeepingLayout(torch.autograd.Function):
+    """``x.flatten(1)`` of a channels_last map whose gradient comes back channels_last.
+
+    Flattening NHWC storage in NCHW order copies; autograd's gradient of that copy
+    is an NCHW tensor, and the backbone's last element-wise backward (e.g. the
+    ReLU's ``threshold_backward``, saved output NHWC) then runs a slow mixed-layout
+    kernel (nature_cnn: ~5x that op's time). Same values and gradients.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
+        ctx.shape = x.shape
+        return x.flatten(1)
+
+    @staticmethod
+    def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:
+        return g.reshape(ctx.shape).contiguous(memory_format=torch.channels_last)
+
+
+class FeatureFlatten(nn.Module):
+    """``nn.Flatten()`` for backbone outputs, layout-aware for channels_last maps."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (x.dim() == 4 and x.requires_grad and not x.is_contiguous()
+                and x.is_contiguous(memory_format=torch.channels_last)):
+            return _FlattenKeepingLayout.apply(x)
+        return x.flatten(1)
+
+
 _loading_saved_model = contextvars.ContextVar("drivefx_loading_saved_model", default=False)
 
 
@@ -189,7 +218,7 @@ class DrivefxExtractor(BaseFeaturesExtractor):
             self.weights_file = str(path)
         if norm == "group":
             batchnorm_to_groupnorm(self.backbone)
-        self.flatten = nn.Flatten()
+        self.flatten = FeatureFlatten()
         with torch.no_grad():
             was_training = self.backbone.training
             self.backbone.eval()  # BatchNorm must not see the sizing sample

@@ -20,9 +20,11 @@ IMPALA_CHANNELS = (16, 32, 32)
 
 
 def build_nature_cnn(ctx: BuildContext) -> nn.Sequential:
-    """SB3's ``NatureCNN.cnn``: 32 8x8/4, 64 4x4/2, 64 3x3/1 convs, each with ReLU, then flatten.
+    """SB3's ``NatureCNN.cnn``: 32 8x8/4, 64 4x4/2, 64 3x3/1 convs, each with ReLU.
 
-    The layer indices (0, 2, 4) match SB3's ``cnn.*`` keys.
+    The layer indices (0, 2, 4) match SB3's ``cnn.*`` keys. SB3's trailing
+    ``nn.Flatten`` is core's (``DrivefxExtractor.flatten``, layout-aware under
+    channels_last): the same function.
     """
     return nn.Sequential(
         nn.Conv2d(ctx.in_channels, 32, kernel_size=8, stride=4, padding=0),
@@ -31,7 +33,6 @@ def build_nature_cnn(ctx: BuildContext) -> nn.Sequential:
         nn.ReLU(),
         nn.Conv2d(64, 64, kernel_size=3, stride=1, padding=0),
         nn.ReLU(),
-        nn.Flatten(),
     )
 
 

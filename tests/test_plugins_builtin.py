@@ -111,6 +111,33 @@ def test_sam_block_optimised_equals_reference_formula_and_gradients(channels_las
     torch.testing.assert_close(gx, rgx)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_sam_channel_pool_matches_autograd_exactly_with_ties(dtype, channels_last):
+    """Integer-valued maps are full of ties: the max's gradient must go where max(dim) points."""
+    torch.manual_seed(0)
+    for shape in [(2, 8, 11, 9), (3, 4, 10, 12), (2, 16, 7, 7)]:
+        x = torch.randint(-2, 3, shape).to(dtype)
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        g = torch.randint(-3, 4, (shape[0], 2, *shape[2:])).to(dtype)
+        x1, x2 = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+        got = sam_msnet._ChannelMeanMax.apply(x1)
+        want = torch.cat([x2.mean(1, keepdim=True), x2.max(1, keepdim=True).values], 1)
+        assert torch.equal(got, want)
+        (gx1,) = torch.autograd.grad(got, x1, g)
+        (gx2,) = torch.autograd.grad(want, x2, g)
+        assert torch.equal(gx1, gx2)
+
+
+@pytest.mark.parametrize("channels", [8, 16, 32, 6])
+def test_sam_bf16_channel_mean_is_bit_identical_to_mean(channels):
+    torch.manual_seed(1)
+    for scale in (1e-3, 1.0, 1e3):
+        x = (torch.randn(4, channels, 19, 17) * scale).bfloat16()
+        assert torch.equal(sam_msnet._channel_mean(x), x.mean(1, keepdim=True))
+
+
 def test_sam_channel_pool_gradcheck():
     x = torch.randn(2, 4, 5, 3, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(sam_msnet._ChannelMeanMax.apply, (x,))

@@ -339,3 +339,17 @@ def test_bf16_channels_last_learns_what_fp32_learns():
     for name, (_before, after) in results.items():
         assert after >= 0.9, (name, results)
     assert abs(results["fp32"][1] - results["bf16"][1]) <= 0.1, results
+
+
+def test_flatten_of_channels_last_maps_keeps_the_gradient_layout():
+    from drivefx_core.extractor import FeatureFlatten
+
+    x = torch.randn(2, 3, 4, 5).contiguous(memory_format=torch.channels_last).requires_grad_(True)
+    y = FeatureFlatten()(x)
+    assert torch.equal(y, x.detach().flatten(1))
+    g = torch.arange(y.numel(), dtype=torch.float32).view_as(y)
+    (gx,) = torch.autograd.grad(y, x, g)
+    assert torch.equal(gx, g.view(2, 3, 4, 5))
+    assert gx.is_contiguous(memory_format=torch.channels_last)
+    plain = torch.randn(2, 3, 4, 5, requires_grad=True)  # NCHW: the plain flatten
+    assert FeatureFlatten()(plain).grad_fn.name() != "_FlattenKeepingLayoutBackward"
