@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from drivefx_core import BuildContext, ConfigError, ExtractorSpec, InputAdapterSpec, hookimpl
@@ -89,6 +90,74 @@ class _ChannelMeanMax(torch.autograd.Function):
         return grad
 
 
+class _Layout(torch.autograd.Function):
+    """``x`` in memory format ``fmt``; the gradient goes back in ``x``'s own format."""
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, fmt: torch.memory_format) -> torch.Tensor:
+        ctx.nhwc = not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+        return x.contiguous(memory_format=fmt)
+
+    @staticmethod
+    def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor, None]:
+        fmt = torch.channels_last if ctx.nhwc else torch.contiguous_format
+        return g.contiguous(memory_format=fmt), None
+
+
+def _is_nhwc(x: torch.Tensor) -> bool:
+    return not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+
+
+class MaxPool2dNHWC(nn.MaxPool2d):
+    """``nn.MaxPool2d`` computed in channels_last, returned in the input's layout.
+
+    CPU max-pooling of NCHW tensors runs a scalar loop (~30 ms for a
+    (64, 8, 150, 150) map here), NHWC pooling vectorises over channels (~9 ms
+    including the layout copy). Same values and the same gradient routing:
+    the layout changes, not the arithmetic.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() != 4 or _is_nhwc(x):
+            return super().forward(x)
+        pooled = super().forward(_Layout.apply(x, torch.channels_last))
+        return _Layout.apply(pooled, torch.contiguous_format)
+
+
+class _SameConv(torch.autograd.Function):
+    """``F.conv2d(x, w, b, padding=k // 2)`` (stride 1, odd k) with a faster input gradient.
+
+    For the SAM's 2 -> 1 channel conv, oneDNN's backward-data is slow (few
+    channels); the input gradient of a "same" correlation is the same-size
+    correlation of the output gradient with the flipped, transposed kernel,
+    which oneDNN's forward computes ~2x faster. Weight and bias gradients stay
+    oneDNN's backward-weights. Same gradients, float rounding aside.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, w)
+        ctx.padding = w.shape[-1] // 2
+        return F.conv2d(x, w, b, padding=ctx.padding)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        x, w = ctx.saved_tensors
+        p = ctx.padding
+        need_x, need_w, need_b = ctx.needs_input_grad
+        gx = F.conv2d(g, w.flip(-1, -2).transpose(0, 1), padding=p) if need_x else None
+        gw = gb = None
+        if need_w or need_b:
+            _, gw, gb = torch.ops.aten.convolution_backward(
+                g, x, w, [w.shape[0]], [1, 1], [p, p], [1, 1], False, [0, 0], 1,
+                [False, need_w, need_b],
+            )
+        if gx is not None and _is_nhwc(x):
+            gx = gx.contiguous(memory_format=torch.channels_last)
+        return gx, gw, gb
+
+
 class SpatialAttention(nn.Module):
     """CBAM's spatial attention module (Woo et al. 2018), the paper's SAM.
 
@@ -109,7 +178,12 @@ class SpatialAttention(nn.Module):
         # Layout hint only: oneDNN runs this 2->1 channel conv ~5x faster (forward and
         # backward) in channels_last than in NCHW on CPU; the values are the same.
         pooled = pooled.contiguous(memory_format=torch.channels_last)
-        return torch.sigmoid(self.conv(pooled))
+        conv = self.conv
+        if conv.kernel_size[0] % 2 == 1 and conv.kernel_size[0] == conv.kernel_size[1]:
+            # the module's parameters in the input's dtype (bf16 under autocast), cast by autograd
+            w, b = conv.weight.to(pooled.dtype), conv.bias.to(pooled.dtype)
+            return torch.sigmoid(_SameConv.apply(pooled, w, b))
+        return torch.sigmoid(conv(pooled))
 
 
 class SamBlock(nn.Module):
@@ -124,7 +198,7 @@ class SamBlock(nn.Module):
         self.conv = nn.Conv2d(in_channels, out_channels, kernel_size, padding="same")
         self.sam = SpatialAttention() if use_sam else None
         self.act = nn.ReLU()
-        self.pool = nn.MaxPool2d(2)
+        self.pool = MaxPool2dNHWC(2)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         f = self.conv(x)

@@ -138,6 +138,24 @@ def test_sam_bf16_channel_mean_is_bit_identical_to_mean(channels):
         assert torch.equal(sam_msnet._channel_mean(x), x.mean(1, keepdim=True))
 
 
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_sam_same_conv_gradients_match_conv2d(channels_last):
+    torch.manual_seed(2)
+    x = torch.randn(2, 2, 9, 8, dtype=torch.float64)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    w = torch.randn(1, 2, 7, 7, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(1, dtype=torch.float64, requires_grad=True)
+    x.requires_grad_(True)
+    assert torch.autograd.gradcheck(sam_msnet._SameConv.apply, (x, w, b))
+    g = torch.randn(2, 1, 9, 8, dtype=torch.float64)
+    got = torch.autograd.grad(sam_msnet._SameConv.apply(x, w, b), (x, w, b), g)
+    want = torch.autograd.grad(F.conv2d(x, w, b, padding=3), (x, w, b), g)
+    for a, e in zip(got, want, strict=True):
+        torch.testing.assert_close(a, e)
+    assert got[0].is_contiguous(memory_format=torch.channels_last) == channels_last or not channels_last
+
+
 def test_sam_channel_pool_gradcheck():
     x = torch.randn(2, 4, 5, 3, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(sam_msnet._ChannelMeanMax.apply, (x,))
