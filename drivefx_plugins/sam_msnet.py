@@ -80,13 +80,16 @@ class _ChannelMeanMax(torch.autograd.Function):
         g_mean = g[:, :1] / c
         g_both = g_mean + g[:, 1:]
         grad = torch.empty_like(x)  # keeps x's memory format
-        taken = None
-        for k in range(c):  # first channel equal to the max gets g_max, as max(dim)'s index
+        free = None  # pixels whose max channel is still to be found
+        for k in range(c):  # the first channel equal to the max gets g_max, as max(dim)'s index
             hit = x[:, k : k + 1] == mx
-            if taken is not None:
-                hit &= ~taken
-            grad[:, k : k + 1] = torch.where(hit, g_both, g_mean)
-            taken = hit if taken is None else taken | hit
+            if free is None:
+                free = ~hit
+            else:
+                hit &= free
+                if k < c - 1:
+                    free ^= hit  # hit is inside free: free & ~hit
+            torch.where(hit, g_both, g_mean, out=grad[:, k : k + 1])
         return grad
 
 
