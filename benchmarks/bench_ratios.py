@@ -381,7 +381,7 @@ def rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
     for r in result.get("env", []):
         t.add_row("(c)", f"env steps/s, paper vs stock racetrack-v1, {r['n_envs']} env(s)",
                   f"{r['stock_steps_per_s']:.1f}", f"{r['drivefx_steps_per_s']:.1f}", x(r["ratio"]),
-                  x(r.get("ratio_best")), "-", "")
+                  x(r.get("ratio_best")), ">= 1.8x", met(r["ratio"] >= 1.8))
     d = result.get("end_to_end")
     if d:
         extra = " + PASSIVE" if d.get("omp_passive") else ""

@@ -261,13 +261,14 @@ def bench_extractor(
         fwd()
     lat = [time_call(fwd, dev) for _ in range(max(5, 4 * repeats))]
     train_ext = build_extractor(extractor, space, **kw, **skw)
-    step = train_step_fn(train_ext, dev, batch_size, obs_shape)
+    step = train_step_fn(train_ext, dev, batch_size, obs_shape,
+                         fused_adam=bool((speed or {}).get("fused_adam", False)))
     train = interleaved({"train": step}, repeats, dev, warmup=1)["train"]
     row: dict[str, Any] = {
         "extractor": extractor,
         "obs_shape": list(obs_shape),
         "device": dev.type,
-        "speed": speed_kwargs(speed) if speed else dict(SPEED_DEFAULTS),
+        "speed": policy_speed_kwargs(speed) if speed else {**SPEED_DEFAULTS, "fused_adam": False},
         "speed_label": (speed or {}).get("label", "fp32"),
         "params": total,
         "trainable_params": trainable,

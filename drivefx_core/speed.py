@@ -344,10 +344,12 @@ def synchronize(device: Any) -> None:
         torch.cuda.synchronize()
 
 
-def train_step_fn(module, device: Any, batch_size: int, obs_shape: Sequence[int], seed: int = 0) -> Callable[[], None]:
+def train_step_fn(module, device: Any, batch_size: int, obs_shape: Sequence[int], seed: int = 0,
+                  fused_adam: bool = False) -> Callable[[], None]:
     """A closure doing one PPO-like training step: forward, a linear head, backward, Adam.
 
-    The input is a float batch in [0, 1] (what SB3's ``preprocess_obs`` gives the extractor).
+    The input is a float batch in [0, 1] (what SB3's ``preprocess_obs`` gives the extractor);
+    Adam is SB3's (eps 1e-5), or torch's fused Adam with ``fused_adam``.
     """
     import torch
 
@@ -356,7 +358,8 @@ def train_step_fn(module, device: Any, batch_size: int, obs_shape: Sequence[int]
     gen = torch.Generator().manual_seed(seed)
     x = torch.rand((batch_size, *obs_shape), generator=gen).to(dev)
     head = torch.nn.Linear(module.features_dim, 2).to(dev)
-    opt = torch.optim.Adam([*module.parameters(), *head.parameters()], lr=3e-4)
+    opt = torch.optim.Adam([*module.parameters(), *head.parameters()], lr=3e-4, eps=1e-5,
+                           fused=True if fused_adam else None)
 
     def step() -> None:
         out = head(module(x))

@@ -55,8 +55,16 @@ def _queries(network, rng, n_random: int, n_per_lane: int):
     return queries
 
 
+@pytest.fixture
+def index_every_road(monkeypatch):
+    """Exercise the indexed code on every road, also those small enough to go to stock's."""
+    from drivefx_core.scenarios import fast_lanes
+
+    monkeypatch.setattr(fast_lanes, "MIN_INDEXED_LANES", 0)
+
+
 @pytest.mark.parametrize("name", NAMES)
-def test_indexed_lookup_returns_stock_lane_for_every_query(name):
+def test_indexed_lookup_returns_stock_lane_for_every_query(name, index_every_road):
     env = make_env(name, seed=3, config={"fast_lanes": True})
     env.reset()
     network = env.unwrapped.road.network
@@ -115,7 +123,30 @@ def test_circular_box_holds_the_whole_arc():
         assert abs(arc[:, 0].min() - xmin) < 1e-3 and abs(arc[:, 1].max() - ymax) < 1e-3
 
 
-def test_ties_go_to_the_first_lane_in_graph_order_like_stock():
+def test_small_roads_use_stock_code(monkeypatch):
+    """Under MIN_INDEXED_LANES lanes every lane is evaluated, as stock does; above, fewer."""
+    from drivefx_core.scenarios import fast_lanes
+
+    calls = []
+    real = StraightLane.distance_with_heading
+    monkeypatch.setattr(
+        StraightLane,
+        "distance_with_heading",
+        lambda self, *a, **k: calls.append(self) or real(self, *a, **k),
+    )
+    net = IndexedRoadNetwork()
+    for i in range(fast_lanes.MIN_INDEXED_LANES - 1):
+        net.add_lane("a", "b", StraightLane([0, 10 * i], [100, 10 * i]))
+    p = np.array([50.0, 1.0])
+    assert net.get_closest_lane_index(p, 0.0) == ("a", "b", 0)
+    assert len(calls) == fast_lanes.MIN_INDEXED_LANES - 1
+    net.add_lane("a", "b", StraightLane([0, 100], [100, 100]))  # now indexed
+    calls.clear()
+    assert net.get_closest_lane_index(p, 0.0) == ("a", "b", 0)
+    assert len(calls) < fast_lanes.MIN_INDEXED_LANES
+
+
+def test_ties_go_to_the_first_lane_in_graph_order_like_stock(index_every_road):
     stock, indexed = RoadNetwork(), IndexedRoadNetwork()
     for net in (stock, indexed):
         net.add_lane("a", "b", StraightLane([0, 0], [100, 0]))
@@ -129,7 +160,7 @@ def test_ties_go_to_the_first_lane_in_graph_order_like_stock():
     assert indexed.get_closest_lane_index(np.array([50.0, 4.0]), 0.0) == ("a", "b", 0)
 
 
-def test_index_follows_added_lanes_and_falls_back_on_non_finite_input():
+def test_index_follows_added_lanes_and_falls_back_on_non_finite_input(index_every_road):
     net = IndexedRoadNetwork()
     net.add_lane("a", "b", StraightLane([0, 0], [100, 0]))
     assert net.get_closest_lane_index(np.array([50.0, 30.0]), 0.0) == ("a", "b", 0)
@@ -143,7 +174,7 @@ def test_index_follows_added_lanes_and_falls_back_on_non_finite_input():
 
 @pytest.mark.parametrize("name", NAMES)
 @pytest.mark.parametrize("connected", [True, False])
-def test_neighbours_are_stock_neighbours(name, connected):
+def test_neighbours_are_stock_neighbours(name, connected, index_every_road):
     env = make_env(name, seed=4)
     env.reset()
     road = env.unwrapped.road

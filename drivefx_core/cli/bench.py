@@ -38,6 +38,7 @@ def run_bench(
     precision: str = "fp32",
     channels_last: bool | str = False,
     compile: bool = False,
+    fused_adam: bool | str = False,
     threads: int | None = None,
     repeats: int | None = None,
     quick: bool = False,
@@ -51,6 +52,7 @@ def run_bench(
 ) -> dict[str, Any]:
     """Everything ``drivefx bench`` measures, as a JSON-able dict (arguments checked first)."""
     from drivefx_core import bench
+    from drivefx_core.optim import check_fused_adam
     from drivefx_core.scenarios import get_scenario
     from drivefx_core.speed import (
         check_speed_options,
@@ -64,6 +66,7 @@ def run_bench(
     extractors = bench.resolve_names(names)
     scenario = get_scenario(scenario).name
     check_speed_options(precision, channels_last, compile)
+    check_fused_adam(fused_adam)
     for n, v in (("--repeats", repeats), ("--max-envs", max_envs), ("--ppo-envs", ppo_envs),
                  ("--ppo-rollout", ppo_rollout), ("--threads", threads)):
         _positive(n, v)
@@ -80,7 +83,8 @@ def run_bench(
     result: dict[str, Any] = {
         "scenario": scenario,
         "obs_shape": list(obs_shape),
-        "requested_speed": {"precision": precision, "channels_last": channels_last, "compile": compile},
+        "requested_speed": {"precision": precision, "channels_last": channels_last, "compile": compile,
+                            "fused_adam": fused_adam},
         "repeats": repeats,
         "quick": quick,
         "machine": machine_info(dev),
@@ -91,7 +95,8 @@ def run_bench(
     speeds: dict[str, dict[str, Any]] = {}
     for name in extractors:
         log(f"extractor {name} ...")
-        speeds[name] = resolve_speed(name, obs_shape, precision, channels_last, dev, compile=compile)
+        speeds[name] = resolve_speed(name, obs_shape, precision, channels_last, dev, compile=compile,
+                                     fused_adam=fused_adam)
         result["extractors"].append(
             bench.bench_extractor(name, obs_shape, device=dev, repeats=repeats,
                                   speed=speeds[name], memory=memory)
@@ -160,6 +165,8 @@ def print_tables(result: dict[str, Any], console: Console) -> None:
 @click.option("--channels-last", "channels_last", type=click.Choice(list(CHANNELS_LAST)), default="false",
               show_default=True, help="channels_last memory format (auto: measured).")
 @click.option("--compile", "compile_", is_flag=True, help="torch.compile the extractor (slow first calls).")
+@click.option("--fused-adam", "fused_adam", type=click.Choice(list(CHANNELS_LAST)), default="false",
+              show_default=True, help="torch's fused Adam instead of SB3's (auto: measured).")
 @click.option("--threads", type=int, default=None, help="torch intra-op threads (default: torch's).")
 @click.option("--repeats", type=int, default=None, help="Timed repetitions (default 5; 2 with --quick).")
 @click.option("--quick", is_flag=True, help="Fewer repetitions and shorter env/PPO runs.")
@@ -171,7 +178,7 @@ def print_tables(result: dict[str, Any], console: Console) -> None:
 @click.option("--ppo-rollout", type=int, default=None, help="Steps per PPO rollout, all envs (default 128; 64 quick).")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="Also write the JSON to this file.")
-def bench_command(names, scenario, device, precision, channels_last, compile_, threads, repeats, quick,
+def bench_command(names, scenario, device, precision, channels_last, compile_, fused_adam, threads, repeats, quick,
                   no_env, no_ppo, no_memory, max_envs, ppo_envs, ppo_rollout, as_json, out) -> None:
     """Measure NAMES (extractors or fnmatch patterns; default: the paper's four and nature_cnn).
 
@@ -182,7 +189,8 @@ def bench_command(names, scenario, device, precision, channels_last, compile_, t
     err = Console(stderr=True)
     result = run_bench(
         tuple(names), scenario=scenario, device=device, precision=precision,
-        channels_last=CHANNELS_LAST[channels_last], compile=compile_, threads=threads, repeats=repeats,
+        channels_last=CHANNELS_LAST[channels_last], compile=compile_,
+        fused_adam=CHANNELS_LAST[fused_adam], threads=threads, repeats=repeats,
         quick=quick, env=not no_env, ppo=not no_ppo, memory=not no_memory, max_envs=max_envs,
         ppo_envs=ppo_envs, ppo_rollout=ppo_rollout,
         log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")),

@@ -54,6 +54,11 @@ _BOX_MARGIN = 1e-6
 
 _UNBOUNDED = None  # box of a lane type without a proven bound: always evaluated
 
+#: Roads with fewer lanes use stock's code: with a handful of lanes (highway: 3, all
+#: parallel and as long as the road) the bound skips little and costs more than it saves
+#: (measured 0.91x on highway with it, 1.19x on paper's 18 lanes).
+MIN_INDEXED_LANES = 6
+
 
 def lane_box(lane: Any) -> tuple[float, float, float, float] | None:
     """``(xmin, ymin, xmax, ymax)`` of the centre line of ``lane``, or None (no bound).
@@ -133,7 +138,7 @@ class IndexedRoadNetwork(RoadNetwork):
         lanes = self._index()
         px, py = float(position[0]), float(position[1])
         if (
-            not lanes
+            len(lanes) < MIN_INDEXED_LANES
             or not (math.isfinite(px) and math.isfinite(py))
             or (heading is not None and not math.isfinite(heading))
         ):
@@ -192,6 +197,14 @@ def on_lane_box(lane: Any) -> tuple[float, float, float, float] | None:
     return (box[0] - grow, box[1] - grow, box[2] + grow, box[3] + grow)
 
 
+def _all_lanes(network: RoadNetwork) -> list:
+    if isinstance(network, IndexedRoadNetwork):
+        return network._index()
+    return [
+        lane for to_dict in network.graph.values() for lanes in to_dict.values() for lane in lanes
+    ]
+
+
 class IndexedRoadMixin:
     """Makes a ``Road``'s ``neighbour_vehicles`` only looks at vehicles that can be on its lanes.
 
@@ -227,7 +240,8 @@ class IndexedRoadMixin:
     def neighbour_vehicles(self, vehicle: Any, lane_index: LaneIndex = None) -> tuple[Any, Any]:
         """Stock's ``(front, rear)`` neighbours of ``vehicle`` on ``lane_index`` (default: its lane)."""
         lane_index = lane_index or vehicle.lane_index
-        boxes = self._search_boxes(lane_index) if lane_index else None
+        small = len(_all_lanes(self.network)) < MIN_INDEXED_LANES
+        boxes = self._search_boxes(lane_index) if lane_index and not small else None
         if boxes is None:
             return super().neighbour_vehicles(vehicle, lane_index)
         near = []
