@@ -173,6 +173,8 @@ class SpatialAttention(nn.Module):
     def __init__(self, kernel_size: int = SAM_KERNEL) -> None:
         super().__init__()
         self.conv = nn.Conv2d(2, 1, kernel_size, padding=kernel_size // 2, bias=True)
+        #: odd square kernel, "same" padding: the fused block (_AttendAndPool) applies
+        self.fusable = kernel_size % 2 == 1
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # [mean_c(x); max_c(x)]; max() as CBAM's code (torch.max(x, 1)[0]), gradient
@@ -187,6 +189,86 @@ class SpatialAttention(nn.Module):
             w, b = conv.weight.to(pooled.dtype), conv.bias.to(pooled.dtype)
             return torch.sigmoid(_SameConv.apply(pooled, w, b))
         return torch.sigmoid(conv(pooled))
+
+
+class _AttendAndPool(torch.autograd.Function):
+    """``maxpool2x2(f * (1 + sigmoid(conv([mean_c f; max_c f]))))`` in one autograd node.
+
+    The SAM's attention, its residual application and the max-pool, with a
+    backward written out by hand so that the full-size maps are touched a few
+    times instead of a dozen (the block is memory-bound at 150x150):
+
+    * the product ``y = f * s`` (``s = 1 + a``) is pooled but not kept; its
+      gradient is non-zero only at the pooled positions, so the gradients of
+      ``f`` through ``y`` (``g * s``) and of ``s`` (``sum_c g * f``) are
+      computed there from gathered values, at a quarter of the size, and
+      scattered (``f``'s into the attention gradient map, ``s``'s summed
+      over channels into one map);
+    * the attention path's gradient of ``f`` (mean share plus the maximum at
+      its first channel, as in :class:`_ChannelMeanMax`) is written once, and
+      the pooled-path gradient added into it in place.
+
+    Same values and gradients as the unfused modules (float rounding order
+    aside; tested against the formula, with ties). Pooling runs in
+    channels_last (see :class:`MaxPool2dNHWC`), floor mode.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, f: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        nhwc = _is_nhwc(f)
+        mx = f.amax(dim=1, keepdim=True)
+        pooled = torch.cat([_channel_mean(f), mx], dim=1).contiguous(memory_format=torch.channels_last)
+        pad = w.shape[-1] // 2
+        a = torch.sigmoid(F.conv2d(pooled, w, b, padding=pad))
+        y = torch.empty_like(f, memory_format=torch.channels_last)
+        torch.mul(f, 1.0 + a, out=y)
+        out, idx = F.max_pool2d(y, 2, return_indices=True)
+        del y
+        fmt = torch.channels_last if nhwc else torch.contiguous_format
+        out = out.contiguous(memory_format=fmt)
+        ctx.save_for_backward(f, mx, pooled, w, a, idx.contiguous())
+        ctx.pad = pad
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f, mx, pooled, w, a, idx = ctx.saved_tensors
+        bsz, c, h, wd = f.shape
+        idx3 = idx.view(bsz, c, -1)  # flat h * W + w per (sample, channel) plane
+        g3 = g.contiguous().view(bsz, c, -1)
+        f3 = f.contiguous().view(bsz, c, h * wd)
+        s3 = (1.0 + a).reshape(bsz, 1, h * wd)
+        # gradient of s = 1 + a: sum over channels of g * f at the pooled positions
+        g_s = torch.zeros_like(s3).scatter_add_(
+            2, idx3.reshape(bsz, 1, -1), (g3 * f3.gather(2, idx3)).reshape(bsz, 1, -1)
+        )
+        g_z = g_s.view_as(a) * a * (1.0 - a)  # through the sigmoid
+        pad = ctx.pad
+        g_pooled = F.conv2d(g_z, w.flip(-1, -2).transpose(0, 1), padding=pad)
+        _, g_w, g_b = torch.ops.aten.convolution_backward(
+            g_z, pooled, w, [w.shape[0]], [1, 1], [pad, pad], [1, 1], False, [0, 0], 1,
+            [False, True, True],
+        )
+        # attention path: mean share everywhere, max share at the first max channel
+        g_mean = g_pooled[:, :1] / c
+        g_both = g_mean + g_pooled[:, 1:]
+        grad = torch.empty_like(f, memory_format=torch.contiguous_format)
+        free = None
+        for k in range(c):
+            hit = f[:, k : k + 1] == mx
+            if free is None:
+                free = ~hit
+            else:
+                hit &= free
+                if k < c - 1:
+                    free ^= hit
+            torch.where(hit, g_both, g_mean, out=grad[:, k : k + 1])
+        # pooled path: g * s at the pooled positions
+        grad.view(bsz, c, -1).scatter_add_(2, idx3, g3 * s3.expand(bsz, c, -1).gather(2, idx3))
+        if _is_nhwc(f):
+            grad = grad.contiguous(memory_format=torch.channels_last)
+        return grad, g_w, g_b
 
 
 class SamBlock(nn.Module):
@@ -205,8 +287,15 @@ class SamBlock(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         f = self.conv(x)
-        if self.sam is not None:
-            f = f * (1.0 + self.sam(f))  # = f + f * a, one pass over f instead of two
+        sam = self.sam
+        if sam is not None and sam.fusable and not (sam._forward_hooks or sam._forward_pre_hooks):
+            # attention, residual and pool in one node; hooks on the SAM (attention maps
+            # for reports) need the module's own forward, below
+            conv = sam.conv
+            w, b = conv.weight.to(f.dtype), conv.bias.to(f.dtype)
+            return self.act(_AttendAndPool.apply(f, w, b))
+        if sam is not None:
+            f = f * (1.0 + sam(f))  # = f + f * a, one pass over f instead of two
         # relu and a max-pool commute (relu is monotone; equal values and gradients):
         # relu on the 4x smaller pooled map saves a full-size pass forward and backward.
         return self.act(self.pool(f))

@@ -156,6 +156,47 @@ def test_sam_same_conv_gradients_match_conv2d(channels_last):
     assert got[0].is_contiguous(memory_format=torch.channels_last) == channels_last or not channels_last
 
 
+def _reference_attend_and_pool(f, w, b):
+    pooled = torch.cat([f.mean(1, keepdim=True), f.max(1, keepdim=True).values], 1)
+    a = torch.sigmoid(F.conv2d(pooled, w, b, padding=w.shape[-1] // 2))
+    return F.max_pool2d(f + f * a, 2)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("shape", [(2, 8, 11, 9), (3, 4, 10, 12), (2, 16, 7, 7)])
+def test_sam_fused_attention_and_pool_match_the_formula_with_ties(channels_last, shape):
+    """Integer-valued maps tie in the channel max and in the 2x2 pool: routing must match."""
+    torch.manual_seed(3)
+    f = torch.randint(-2, 3, shape).double()
+    if channels_last:
+        f = f.contiguous(memory_format=torch.channels_last)
+    w = torch.randn(1, 2, 7, 7, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(1, dtype=torch.float64, requires_grad=True)
+    f1, f2 = f.clone().requires_grad_(True), f.clone().requires_grad_(True)
+    got = sam_msnet._AttendAndPool.apply(f1, w, b)
+    want = _reference_attend_and_pool(f2, w, b)
+    torch.testing.assert_close(got, want)
+    g = torch.randn_like(want)
+    for a, e in zip(torch.autograd.grad(got, (f1, w, b), g),
+                    torch.autograd.grad(want, (f2, w, b), g), strict=True):
+        torch.testing.assert_close(a, e)
+    assert torch.autograd.gradcheck(sam_msnet._AttendAndPool.apply,
+                                    (torch.randn(2, 3, 5, 6, dtype=torch.float64, requires_grad=True), w, b))
+
+
+def test_sam_hooks_on_the_attention_get_the_map_and_the_same_output():
+    torch.manual_seed(4)
+    block = SamBlock(1, 4, 3, use_sam=True)
+    x = torch.rand(2, 1, 12, 12)
+    fused = block(x)
+    maps = []
+    handle = block.sam.register_forward_hook(lambda mod, inp, out: maps.append(out))
+    hooked = block(x)
+    handle.remove()
+    assert len(maps) == 1 and maps[0].shape == (2, 1, 12, 12)
+    torch.testing.assert_close(hooked, fused)
+
+
 def test_sam_channel_pool_gradcheck():
     x = torch.randn(2, 4, 5, 3, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(sam_msnet._ChannelMeanMax.apply, (x,))
