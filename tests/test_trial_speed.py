@@ -19,4 +19,5 @@ def test_trial_records_resolved_speed_settings(tmp_path):
     speed = json.loads((tmp_path / "t" / "status.json").read_text())["speed"]
     assert (speed["precision"], speed["channels_last"]) == ("bf16", True)
     assert "bf16" in speed["numerics"]
-    assert speed["fused_adam"] is True
+    assert speed["fused_adam"] is True and speed["label"] == "bf16+channels_last+fused_adam"
+    assert speed["optimizer"] == {"requested": True, "fused_adam": True}
