@@ -53,6 +53,50 @@ def _channel_mean(x: torch.Tensor) -> torch.Tensor:
     return x.mean(dim=1, keepdim=True)
 
 
+def _mean_max_grad(x: torch.Tensor, mx: torch.Tensor, g_pooled: torch.Tensor,
+                   memory_format: torch.memory_format = torch.preserve_format) -> torch.Tensor:
+    """Gradient of ``x`` through ``[mean_c(x); max_c(x)]`` given ``g_pooled`` (B, 2, H, W).
+
+    ``g_mean / C`` everywhere plus ``g_max`` at the first channel equal to the
+    maximum ``mx`` (the index ``max(dim)`` returns), written channel by channel
+    with ``where``: no indices kept, no ``scatter_add_`` (which copies the map).
+    """
+    c = x.shape[1]
+    g_mean = g_pooled[:, :1] / c
+    g_both = g_mean + g_pooled[:, 1:]
+    grad = torch.empty_like(x, memory_format=memory_format)
+    free = None  # pixels whose max channel is still to be found
+    for k in range(c):
+        hit = x[:, k : k + 1] == mx
+        if free is None:
+            free = ~hit
+        else:
+            hit &= free
+            if k < c - 1:
+                free ^= hit  # hit is inside free: free & ~hit
+        torch.where(hit, g_both, g_mean, out=grad[:, k : k + 1])
+    return grad
+
+
+def _same_conv_grads(g: torch.Tensor, x: torch.Tensor, w: torch.Tensor, need_x: bool = True,
+                     need_w: bool = True, need_b: bool = True) -> tuple[torch.Tensor | None, ...]:
+    """Gradients of ``F.conv2d(x, w, b, padding=k // 2)`` (stride 1, odd k) for output grad ``g``.
+
+    The input gradient of a "same" correlation is the same-size correlation of
+    ``g`` with the flipped, transposed kernel: oneDNN's forward computes it ~2x
+    faster than its backward-data for the SAM's 2 -> 1 channels. Weight and
+    bias gradients are oneDNN's backward-weights.
+    """
+    p = w.shape[-1] // 2
+    gx = F.conv2d(g, w.flip(-1, -2).transpose(0, 1), padding=p) if need_x else None
+    gw = gb = None
+    if need_w or need_b:
+        _, gw, gb = torch.ops.aten.convolution_backward(
+            g, x, w, [w.shape[0]], [1, 1], [p, p], [1, 1], False, [0, 0], 1, [False, need_w, need_b]
+        )
+    return gx, gw, gb
+
+
 class _ChannelMeanMax(torch.autograd.Function):
     """``cat([x.mean(1, keepdim=True), x.max(1, keepdim=True).values], 1)`` with a lean backward.
 
@@ -76,21 +120,7 @@ class _ChannelMeanMax(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:
         x, mx = ctx.saved_tensors
-        c = x.shape[1]
-        g_mean = g[:, :1] / c
-        g_both = g_mean + g[:, 1:]
-        grad = torch.empty_like(x)  # keeps x's memory format
-        free = None  # pixels whose max channel is still to be found
-        for k in range(c):  # the first channel equal to the max gets g_max, as max(dim)'s index
-            hit = x[:, k : k + 1] == mx
-            if free is None:
-                free = ~hit
-            else:
-                hit &= free
-                if k < c - 1:
-                    free ^= hit  # hit is inside free: free & ~hit
-            torch.where(hit, g_both, g_mean, out=grad[:, k : k + 1])
-        return grad
+        return _mean_max_grad(x, mx, g)
 
 
 class _Layout(torch.autograd.Function):
@@ -147,15 +177,7 @@ class _SameConv(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         x, w = ctx.saved_tensors
-        p = ctx.padding
-        need_x, need_w, need_b = ctx.needs_input_grad
-        gx = F.conv2d(g, w.flip(-1, -2).transpose(0, 1), padding=p) if need_x else None
-        gw = gb = None
-        if need_w or need_b:
-            _, gw, gb = torch.ops.aten.convolution_backward(
-                g, x, w, [w.shape[0]], [1, 1], [p, p], [1, 1], False, [0, 0], 1,
-                [False, need_w, need_b],
-            )
+        gx, gw, gb = _same_conv_grads(g, x, w, *ctx.needs_input_grad)
         if gx is not None and _is_nhwc(x):
             gx = gx.contiguous(memory_format=torch.channels_last)
         return gx, gw, gb
@@ -227,7 +249,6 @@ class _AttendAndPool(torch.autograd.Function):
         fmt = torch.channels_last if nhwc else torch.contiguous_format
         out = out.contiguous(memory_format=fmt)
         ctx.save_for_backward(f, mx, pooled, w, a, idx.contiguous())
-        ctx.pad = pad
         return out
 
     @staticmethod
@@ -244,26 +265,9 @@ class _AttendAndPool(torch.autograd.Function):
             2, idx3.reshape(bsz, 1, -1), (g3 * f3.gather(2, idx3)).reshape(bsz, 1, -1)
         )
         g_z = g_s.view_as(a) * a * (1.0 - a)  # through the sigmoid
-        pad = ctx.pad
-        g_pooled = F.conv2d(g_z, w.flip(-1, -2).transpose(0, 1), padding=pad)
-        _, g_w, g_b = torch.ops.aten.convolution_backward(
-            g_z, pooled, w, [w.shape[0]], [1, 1], [pad, pad], [1, 1], False, [0, 0], 1,
-            [False, True, True],
-        )
+        g_pooled, g_w, g_b = _same_conv_grads(g_z, pooled, w)
         # attention path: mean share everywhere, max share at the first max channel
-        g_mean = g_pooled[:, :1] / c
-        g_both = g_mean + g_pooled[:, 1:]
-        grad = torch.empty_like(f, memory_format=torch.contiguous_format)
-        free = None
-        for k in range(c):
-            hit = f[:, k : k + 1] == mx
-            if free is None:
-                free = ~hit
-            else:
-                hit &= free
-                if k < c - 1:
-                    free ^= hit
-            torch.where(hit, g_both, g_mean, out=grad[:, k : k + 1])
+        grad = _mean_max_grad(f, mx, g_pooled, torch.contiguous_format)
         # pooled path: g * s at the pooled positions
         grad.view(bsz, c, -1).scatter_add_(2, idx3, g3 * s3.expand(bsz, c, -1).gather(2, idx3))
         if _is_nhwc(f):

@@ -43,7 +43,7 @@ from highway_env.road.lane import CircularLane, StraightLane
 from highway_env.road.regulation import RegulatedRoad
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
 
-from drivefx_core.errors import ConfigError
+from drivefx_core.scenarios.options import config_flag
 
 #: Env config key that switches the indexed look-up on.
 FAST_LANES_KEY = "fast_lanes"
@@ -169,13 +169,8 @@ class IndexedRoadNetwork(RoadNetwork):
 
 def fast_lanes_enabled(config: Any) -> bool:
     """``config[FAST_LANES_KEY]`` (False when absent); ``ConfigError`` unless it is a bool."""
-    value = config.get(FAST_LANES_KEY, False)
-    if not isinstance(value, bool | np.bool_):
-        raise ConfigError(
-            f"config[{FAST_LANES_KEY!r}]={value!r} is not valid: it must be True (indexed, "
-            f"exact lane look-ups) or False (stock highway-env look-ups)."
-        )
-    return bool(value)
+    return config_flag(config, FAST_LANES_KEY, "indexed, exact lane look-ups",
+                       "stock highway-env look-ups")
 
 
 #: Slack added to the on-lane margin of ``Road.neighbour_vehicles`` (1 m) when deciding

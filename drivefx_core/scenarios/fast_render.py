@@ -54,7 +54,7 @@ from highway_env.road.graphics import LaneGraphics, RoadGraphics
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
 from highway_env.vehicle.graphics import VehicleGraphics
 
-from drivefx_core.errors import ConfigError
+from drivefx_core.scenarios.options import config_flag
 
 #: Env config key that switches fast rendering on.
 FAST_RENDER_KEY = "fast_render"
@@ -446,13 +446,8 @@ class FastGrayscaleObservation(GrayscaleObservation):
 
 def fast_render_enabled(config: Any) -> bool:
     """``config[FAST_RENDER_KEY]`` (False when absent); ``ConfigError`` unless it is a bool."""
-    value = config.get(FAST_RENDER_KEY, False)
-    if not isinstance(value, bool | np.bool_):
-        raise ConfigError(
-            f"config[{FAST_RENDER_KEY!r}]={value!r} is not valid: it must be True (fast, "
-            f"bit-identical drawing) or False (stock highway-env drawing)."
-        )
-    return bool(value)
+    return config_flag(config, FAST_RENDER_KEY, "fast, bit-identical drawing",
+                       "stock highway-env drawing")
 
 
 def install_fast_rendering(env: Any) -> bool:
