@@ -53,6 +53,30 @@ def _channel_mean(x: torch.Tensor) -> torch.Tensor:
     return x.mean(dim=1, keepdim=True)
 
 
+_HALF = (torch.bfloat16, torch.float16)
+
+
+def _gather(x: torch.Tensor, dim: int, index: torch.Tensor) -> torch.Tensor:
+    """``x.gather(dim, index)``; 2-byte floats gather their bits as int16 (~2.5x faster on CPU)."""
+    if x.dtype in _HALF:
+        return x.view(torch.int16).gather(dim, index).view(x.dtype)
+    return x.gather(dim, index)
+
+
+def _add_at_unique(x: torch.Tensor, dim: int, index: torch.Tensor, src: torch.Tensor) -> None:
+    """``x.scatter_add_(dim, index, src)`` for indices unique along ``dim``, in place.
+
+    CPU ``scatter_add_``/``scatter_`` on bf16 run ~17x slower than the same
+    ``scatter_`` on the int16 bits; with unique indices (the positions a 2x2
+    stride-2 max-pool picked) adding is gather + add + scatter, same values.
+    """
+    if x.dtype in _HALF:
+        total = _gather(x, dim, index) + src
+        x.view(torch.int16).scatter_(dim, index, total.view(torch.int16))
+    else:
+        x.scatter_add_(dim, index, src)
+
+
 def _mean_max_grad(x: torch.Tensor, mx: torch.Tensor, g_pooled: torch.Tensor,
                    memory_format: torch.memory_format = torch.preserve_format) -> torch.Tensor:
     """Gradient of ``x`` through ``[mean_c(x); max_c(x)]`` given ``g_pooled`` (B, 2, H, W).
@@ -237,19 +261,20 @@ class _AttendAndPool(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, f: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        nhwc = _is_nhwc(f)
+        ctx.nhwc = _is_nhwc(f)
+        # channel reductions and the first-max routing are fast on NCHW, pooling on NHWC:
+        # a channels_last f is copied to NCHW once here (and its gradient back once)
+        f = f.contiguous()
         mx = f.amax(dim=1, keepdim=True)
         pooled = torch.cat([_channel_mean(f), mx], dim=1).contiguous(memory_format=torch.channels_last)
         pad = w.shape[-1] // 2
         a = torch.sigmoid(F.conv2d(pooled, w, b, padding=pad))
         y = torch.empty_like(f, memory_format=torch.channels_last)
         torch.mul(f, 1.0 + a, out=y)
-        out, idx = F.max_pool2d(y, 2, return_indices=True)
+        out, idx = F.max_pool2d(y, 2, return_indices=True)  # channels_last, like y
         del y
-        fmt = torch.channels_last if nhwc else torch.contiguous_format
-        out = out.contiguous(memory_format=fmt)
         ctx.save_for_backward(f, mx, pooled, w, a, idx.contiguous())
-        return out
+        return out if ctx.nhwc else out.contiguous()
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -258,19 +283,20 @@ class _AttendAndPool(torch.autograd.Function):
         bsz, c, h, wd = f.shape
         idx3 = idx.view(bsz, c, -1)  # flat h * W + w per (sample, channel) plane
         g3 = g.contiguous().view(bsz, c, -1)
-        f3 = f.contiguous().view(bsz, c, h * wd)
+        f3 = f.view(bsz, c, h * wd)
         s3 = (1.0 + a).reshape(bsz, 1, h * wd)
         # gradient of s = 1 + a: sum over channels of g * f at the pooled positions
-        g_s = torch.zeros_like(s3).scatter_add_(
-            2, idx3.reshape(bsz, 1, -1), (g3 * f3.gather(2, idx3)).reshape(bsz, 1, -1)
+        g_s = torch.zeros_like(s3).scatter_add_(  # sums over channels: real accumulation
+            2, idx3.reshape(bsz, 1, -1), (g3 * _gather(f3, 2, idx3)).reshape(bsz, 1, -1)
         )
         g_z = g_s.view_as(a) * a * (1.0 - a)  # through the sigmoid
         g_pooled, g_w, g_b = _same_conv_grads(g_z, pooled, w)
         # attention path: mean share everywhere, max share at the first max channel
         grad = _mean_max_grad(f, mx, g_pooled, torch.contiguous_format)
         # pooled path: g * s at the pooled positions
-        grad.view(bsz, c, -1).scatter_add_(2, idx3, g3 * s3.expand(bsz, c, -1).gather(2, idx3))
-        if _is_nhwc(f):
+        # (each pooled position is in its own 2x2 window: indices unique per plane)
+        _add_at_unique(grad.view(bsz, c, -1), 2, idx3, g3 * _gather(s3.expand(bsz, c, -1), 2, idx3))
+        if ctx.nhwc:
             grad = grad.contiguous(memory_format=torch.channels_last)
         return grad, g_w, g_b
 

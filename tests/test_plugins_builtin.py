@@ -184,6 +184,46 @@ def test_sam_fused_attention_and_pool_match_the_formula_with_ties(channels_last,
                                     (torch.randn(2, 3, 5, 6, dtype=torch.float64, requires_grad=True), w, b))
 
 
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16, torch.float32])
+def test_sam_half_precision_gather_and_unique_scatter_are_exact(dtype):
+    torch.manual_seed(5)
+    x = torch.randn(3, 4, 10, 12).to(dtype)
+    _, idx = F.max_pool2d(x.float(), 2, return_indices=True)  # unique per plane
+    idx3 = idx.view(3, 4, -1)
+    x3 = x.view(3, 4, -1)
+    assert torch.equal(sam_msnet._gather(x3, 2, idx3), x3.gather(2, idx3))
+    src = torch.randn(idx3.shape).to(dtype)
+    got, want = x3.clone(), x3.clone()
+    sam_msnet._add_at_unique(got, 2, idx3, src)
+    want.scatter_add_(2, idx3, src)
+    assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_sam_fused_block_in_bf16_agrees_with_the_module_path(channels_last):
+    """The hooked (module-by-module) and fused paths compute the same bf16 block."""
+    torch.manual_seed(6)
+    block = SamBlock(1, 8, 7, use_sam=True)
+    x = torch.rand(4, 1, 30, 30)
+    if channels_last:
+        block = block.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+
+    def run():
+        xx = x.clone().requires_grad_(True)
+        with torch.autocast("cpu", torch.bfloat16):
+            out = block(xx)
+        (gx,) = torch.autograd.grad(out.float().sum(), xx)
+        return out.float(), gx
+
+    fused = run()
+    handle = block.sam.register_forward_hook(lambda *args: None)  # forces the module path
+    modules = run()
+    handle.remove()
+    torch.testing.assert_close(fused[0], modules[0], rtol=0, atol=0)  # same forward ops
+    torch.testing.assert_close(fused[1], modules[1], rtol=2e-2, atol=2e-2)  # bf16 rounding order
+
+
 def test_sam_hooks_on_the_attention_get_the_map_and_the_same_output():
     torch.manual_seed(4)
     block = SamBlock(1, 4, 3, use_sam=True)
