@@ -250,28 +250,46 @@ def env_ratio(n_envs: int, steps: int, repeats: int) -> dict[str, Any]:
 
 
 def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str,
-               passive: bool) -> dict[str, Any]:
+               passive: bool, runs_per_cell: int = 2) -> dict[str, Any]:
+    """Each cell (extractor x defaults/speed) ``runs_per_cell`` times in fresh processes,
+    alternating which side goes first; a cell's seconds are the mean of its runs."""
     rows = []
     for i, name in enumerate(names):
         s = resolve_speed(name, obs_shape, "auto", "auto", device, fused_adam="auto")  # cached by (b)
-        runs = {}
-        order = ("defaults", "speed") if i % 2 == 0 else ("speed", "defaults")
-        for which in order:
-            log(f"(d) PPO.learn {name} {which}")
-            if which == "defaults":
-                runs[which] = bench.ppo_in_subprocess(name, "paper", n_envs=1, rollout=rollout,
-                                                      device=device, env=DEFAULT_ENV)
-            else:
-                runs[which] = bench.ppo_in_subprocess(name, "paper", n_envs=n_envs_fast, rollout=rollout,
-                                                      device=device, speed=s,
-                                                      env=FAST_ENV if passive else DEFAULT_ENV)
-        rows.append({"extractor": name, "settings": s["label"], **runs,
-                     "ratio": round(runs["speed"]["steps_per_s"] / runs["defaults"]["steps_per_s"], 3)})
+        runs: dict[str, list[dict[str, Any]]] = {"defaults": [], "speed": []}
+        for r in range(runs_per_cell):
+            order = ("defaults", "speed") if (i + r) % 2 == 0 else ("speed", "defaults")
+            for which in order:
+                log(f"(d) PPO.learn {name} {which} run {r + 1}/{runs_per_cell}")
+                if which == "defaults":
+                    out = bench.ppo_in_subprocess(name, "paper", n_envs=1, rollout=rollout,
+                                                  device=device, env=DEFAULT_ENV)
+                else:
+                    out = bench.ppo_in_subprocess(name, "paper", n_envs=n_envs_fast, rollout=rollout,
+                                                  device=device, speed=s,
+                                                  env=FAST_ENV if passive else DEFAULT_ENV)
+                runs[which].append(out)
+        cells = {}
+        for which, outs in runs.items():
+            secs = [o["seconds"] for o in outs]
+            steps = outs[0]["timed_steps"]
+            cells[which] = {**outs[0], "seconds": statistics.mean(secs), "all_seconds": secs,
+                            "steps_per_s": round(steps / statistics.mean(secs), 3),
+                            "best_steps_per_s": round(steps / min(secs), 3), "runs": outs}
+        rows.append({"extractor": name, "settings": s["label"], **cells,
+                     "ratio": round(cells["speed"]["steps_per_s"] / cells["defaults"]["steps_per_s"], 3),
+                     "ratio_best": round(cells["speed"]["best_steps_per_s"]
+                                         / cells["defaults"]["best_steps_per_s"], 3)})
     tot = {k: (sum(r[k]["timed_steps"] for r in rows), sum(r[k]["seconds"] for r in rows))
            for k in ("defaults", "speed")}
+    best = {k: (sum(r[k]["timed_steps"] for r in rows), sum(min(r[k]["all_seconds"]) for r in rows))
+            for k in ("defaults", "speed")}
     sps = {k: round(n / t, 3) for k, (n, t) in tot.items()}
-    return {"rollout": rollout, "n_envs_fast": n_envs_fast, "omp_passive": passive, "rows": rows,
-            "compare_steps_per_s": sps, "ratio": round(sps["speed"] / sps["defaults"], 3)}
+    sps_best = {k: round(n / t, 3) for k, (n, t) in best.items()}
+    return {"rollout": rollout, "n_envs_fast": n_envs_fast, "omp_passive": passive,
+            "runs_per_cell": runs_per_cell, "rows": rows, "compare_steps_per_s": sps,
+            "ratio": round(sps["speed"] / sps["defaults"], 3),
+            "ratio_best": round(sps_best["speed"] / sps_best["defaults"], 3)}
 
 
 # -- (e) threads -------------------------------------------------------------------------------
@@ -388,10 +406,12 @@ def rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
         for r in d["rows"]:
             t.add_row("(d)", f"PPO.learn {r['extractor']}: 1 env fp32 vs {r['speed']['n_envs']} envs "
                       f"{r['settings']}{extra}, steps/s", f"{r['defaults']['steps_per_s']:.2f}",
-                      f"{r['speed']['steps_per_s']:.2f}", x(r["ratio"]), "(1 run each)", "", "")
+                      f"{r['speed']['steps_per_s']:.2f}", x(r["ratio"]),
+                      x(r["ratio_best"]) if "ratio_best" in r else "(1 run each)", "", "")
         t.add_row("(d)", "paper compare, 4 extractors (sum of steps / sum of seconds), steps/s",
                   f"{d['compare_steps_per_s']['defaults']:.2f}", f"{d['compare_steps_per_s']['speed']:.2f}",
-                  x(d["ratio"]), "", ">= 2x", met(d["ratio"] >= 2))
+                  x(d["ratio"]), x(d["ratio_best"]) if "ratio_best" in d else "", ">= 2x",
+                  met(d["ratio"] >= 2))
     for r in result.get("threads", []):
         for k in ("1 thread", "OMP_WAIT_POLICY=PASSIVE"):
             t.add_row("(e)", f"PPO update {r['extractor']} fp32, torch defaults vs {k}, obs/s",
