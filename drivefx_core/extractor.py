@@ -265,15 +265,20 @@ class DrivefxExtractor(BaseFeaturesExtractor):
             return self.resolve_speed()
         return self._speed_settings
 
-    def resolve_speed(self, device: Any = None) -> dict[str, Any]:
-        """Resolve the speed options for ``device`` (default: where the parameters are)."""
+    def resolve_speed(self, device: Any = None, *, fused_adam: bool = False) -> dict[str, Any]:
+        """Resolve the speed options for ``device`` (default: where the parameters are).
+
+        ``fused_adam``: whether the optimizer built around this extractor is fused
+        (the extractor cannot know); it is recorded in the result and its label.
+        """
         from drivefx_core.speed import resolve_speed
 
         if device is None:
             device = next(self.parameters()).device
         self._speed_settings = resolve_speed(
             self.spec_name, self.obs_shape, device=device,
-            extractor_kwargs=self._speed_build_kwargs, **self.speed_request,
+            extractor_kwargs=self._speed_build_kwargs, fused_adam=bool(fused_adam),
+            **self.speed_request,
         )
         self._compiled = None
         return self._speed_settings
@@ -357,8 +362,9 @@ def policy_kwargs(
         "net_arch": dict(DEFAULT_NET_ARCH) if net_arch is None else net_arch,
     }
     if fused_adam == "auto":
-        measure_kw = {k: v for k, v in extractor_kwargs.items()
-                      if k not in ("precision", "channels_last", "compile")}
+        from drivefx_core.speed import SPEED_DEFAULTS
+
+        measure_kw = {k: v for k, v in extractor_kwargs.items() if k not in SPEED_DEFAULTS}
         fused_adam, _ = resolve_fused_adam(
             "auto", spec.name, obs_shape, device,
             dict(measure_kw, features_dim=features_dim),

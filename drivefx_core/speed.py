@@ -358,7 +358,9 @@ def train_step_fn(module, device: Any, batch_size: int, obs_shape: Sequence[int]
     gen = torch.Generator().manual_seed(seed)
     x = torch.rand((batch_size, *obs_shape), generator=gen).to(dev)
     head = torch.nn.Linear(module.features_dim, 2).to(dev)
-    opt = torch.optim.Adam([*module.parameters(), *head.parameters()], lr=3e-4, eps=1e-5,
+    from drivefx_core.optim import SB3_ADAM_EPS
+
+    opt = torch.optim.Adam([*module.parameters(), *head.parameters()], lr=3e-4, eps=SB3_ADAM_EPS,
                            fused=True if fused_adam else None)
 
     def step() -> None:

@@ -546,13 +546,10 @@ class _TrialRun:
                 self.clock = clock = Clock(before)
                 # what the speed options resolved to ("auto" is measured here, once):
                 # they change numerics, so every attempt records them
-                speed = dict(model.policy.features_extractor.resolve_speed())
                 fused = bool(model.policy.optimizer.defaults.get("fused"))  # what SB3 built
-                speed["fused_adam"] = fused
+                speed = dict(model.policy.features_extractor.resolve_speed(fused_adam=fused))
                 speed["optimizer"] = {"requested": spec.extractor_kwargs.get("fused_adam", False),
                                       "fused_adam": fused}
-                if fused:
-                    speed["label"] += "+fused_adam"
                 self.write_status(phase="training", resumed_from=resumed_from,
                                   timesteps=int(model.num_timesteps), speed=speed)
                 logger = configure(str(self.out), ["csv", "tensorboard"])

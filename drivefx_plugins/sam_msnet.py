@@ -147,22 +147,22 @@ class _ChannelMeanMax(torch.autograd.Function):
         return _mean_max_grad(x, mx, g)
 
 
+def _is_nhwc(x: torch.Tensor) -> bool:
+    return not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+
+
 class _Layout(torch.autograd.Function):
     """``x`` in memory format ``fmt``; the gradient goes back in ``x``'s own format."""
 
     @staticmethod
     def forward(ctx: Any, x: torch.Tensor, fmt: torch.memory_format) -> torch.Tensor:
-        ctx.nhwc = not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
+        ctx.nhwc = _is_nhwc(x)
         return x.contiguous(memory_format=fmt)
 
     @staticmethod
     def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor, None]:
         fmt = torch.channels_last if ctx.nhwc else torch.contiguous_format
         return g.contiguous(memory_format=fmt), None
-
-
-def _is_nhwc(x: torch.Tensor) -> bool:
-    return not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last)
 
 
 class MaxPool2dNHWC(nn.MaxPool2d):

@@ -216,6 +216,8 @@ class IndexedRoadMixin:
         self, lane_index: LaneIndex
     ) -> list[tuple[float, float, float, float]] | None:
         cache = self.__dict__.setdefault("_drivefx_search_boxes", {})
+        if lane_index not in cache and len(_all_lanes(self.network)) < MIN_INDEXED_LANES:
+            cache[lane_index] = None  # a small road: stock's loop
         if lane_index not in cache:
             _from, _to, _id = lane_index
             lanes = [self.network.get_lane(lane_index)]
@@ -235,8 +237,7 @@ class IndexedRoadMixin:
     def neighbour_vehicles(self, vehicle: Any, lane_index: LaneIndex = None) -> tuple[Any, Any]:
         """Stock's ``(front, rear)`` neighbours of ``vehicle`` on ``lane_index`` (default: its lane)."""
         lane_index = lane_index or vehicle.lane_index
-        small = len(_all_lanes(self.network)) < MIN_INDEXED_LANES
-        boxes = self._search_boxes(lane_index) if lane_index and not small else None
+        boxes = self._search_boxes(lane_index) if lane_index else None
         if boxes is None:
             return super().neighbour_vehicles(vehicle, lane_index)
         near = []
