@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from drivefx_core import BuildContext, ConfigError, ExtractorSpec, InputAdapterSpec, hookimpl
+from drivefx_plugins import sam_kernels
 
 DEFAULTS: dict[str, Any] = {
     "widths": (8, 16, 32),
@@ -301,6 +302,60 @@ class _AttendAndPool(torch.autograd.Function):
         return grad, g_w, g_b
 
 
+class _AttendAndPoolCpu(torch.autograd.Function):
+    """:class:`_AttendAndPool` with its full-size passes in C++ (:mod:`.sam_kernels`).
+
+    Forward: one pass for ``[mean_c f; max_c f]`` (keeping the first maximum's
+    channel as int16), oneDNN's 7x7 conv and the sigmoid, one pass for
+    ``maxpool2x2(f * (1 + a))`` (keeping each output's window position as
+    uint8). Backward: one pass for the attention conv's output gradient, the
+    conv's gradients as in :class:`_AttendAndPool`, one pass writing ``f``'s
+    gradient. Works on NCHW and channels_last maps without layout copies.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, f: torch.Tensor, w: torch.Tensor, b: torch.Tensor, ops: Any) -> torch.Tensor:
+        # the kernels run on NCHW maps: a channels_last f is copied once (its gradient back once)
+        ctx.nhwc = _is_nhwc(f)
+        f = f.contiguous()
+        pooled, arg = ops.mean_max(f)
+        a = torch.sigmoid(F.conv2d(pooled, w, b, padding=w.shape[-1] // 2)).contiguous()
+        out, pos = ops.attend_pool(f, a)
+        ctx.ops = ops
+        ctx.save_for_backward(f, pooled, w, a, arg, pos)
+        return out.contiguous(memory_format=torch.channels_last) if ctx.nhwc else out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        f, pooled, w, a, arg, pos = ctx.saved_tensors
+        ops = ctx.ops
+        g = g.contiguous()
+        g_z = ops.attention_grad(g, f, a, pos)
+        _, need_w, need_b, _ = ctx.needs_input_grad
+        g_pooled, g_w, g_b = _same_conv_grads(g_z, pooled, w, True, need_w, need_b)
+        grad = None
+        if ctx.needs_input_grad[0]:
+            grad = ops.feature_grad(g, f, a, arg, pos, g_pooled.contiguous())
+            if ctx.nhwc:
+                grad = grad.contiguous(memory_format=torch.channels_last)
+        return grad, g_w, g_b, None
+
+
+def _attend_and_pool(f: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``maxpool2x2(f * (1 + sigmoid(conv([mean_c f; max_c f]))))``, the fastest way available.
+
+    The C++ kernels for CPU tensors when they are built (see :mod:`.sam_kernels`),
+    else, and on CUDA and under ``torch.compile`` (which traces torch ops), the
+    torch ops of :class:`_AttendAndPool`.
+    """
+    if f.device.type == "cpu" and not torch.compiler.is_compiling():
+        ops = sam_kernels.cpu_ops()
+        if ops is not None:
+            return _AttendAndPoolCpu.apply(f, w, b, ops)
+    return _AttendAndPool.apply(f, w, b)
+
+
 class SamBlock(nn.Module):
     """The paper's building block: conv -> SAM with residual -> ReLU -> 2x2 max-pool.
 
@@ -323,7 +378,7 @@ class SamBlock(nn.Module):
             # for reports) need the module's own forward, below
             conv = sam.conv
             w, b = conv.weight.to(f.dtype), conv.bias.to(f.dtype)
-            return self.act(_AttendAndPool.apply(f, w, b))
+            return self.act(_attend_and_pool(f, w, b))
         if sam is not None:
             f = f * (1.0 + sam(f))  # = f + f * a, one pass over f instead of two
         # relu and a max-pool commute (relu is monotone; equal values and gradients):
