@@ -23,7 +23,7 @@ from drivefx_core.hookspecs import hookimpl
 from drivefx_core.registry import Registry, get_registry, get_spec
 from drivefx_core.spec import BuildContext, ExtractorSpec, InputAdapterSpec, PretrainedWeights
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "BuildContext",

@@ -313,11 +313,18 @@ def cache_key(
     compile: bool = False,
     extractor_kwargs: Mapping[str, Any] | None = None,
     batch_size: int = CALIBRATION_BATCH,
+    origin: str = "",
 ) -> tuple[str, dict[str, Any]]:
-    """``(digest, fields)``: one decision per extractor, shape, device, torch, CPU and threads."""
+    """``(digest, fields)``: one decision per extractor, shape, device, torch, CPU and threads.
+
+    ``origin`` (``"distribution==version"`` of the plugin that provides the
+    extractor) is part of the key: a new release of a backbone's code can change
+    which settings are fastest, so it is measured again.
+    """
     m = machine_info(device)
     fields = {
         "extractor": extractor,
+        "origin": origin,
         "obs_shape": [int(s) for s in obs_shape],
         "device": m["device"],
         "device_name": m["device_name"],
@@ -502,7 +509,8 @@ def resolve_speed(
     check_speed_options(precision, channels_last, compile)
     batch_size = int(batch_size or CALIBRATION_BATCH)
     repeats = int(repeats or CALIBRATION_REPEATS)
-    name = get_registry().get(extractor).name
+    spec = get_registry().get(extractor)
+    name = spec.name
     dev = resolve_device(device)
     requested = {"precision": precision, "channels_last": channels_last, "compile": compile}
     cands = candidates(precision, channels_last, dev)
@@ -510,7 +518,8 @@ def resolve_speed(
     path = cache_path()
     if len(cands) > 1:
         key, fields = cache_key(name, obs_shape, dev, cands, compile=compile,
-                                extractor_kwargs=extractor_kwargs, batch_size=batch_size)
+                                extractor_kwargs=extractor_kwargs, batch_size=batch_size,
+                                origin=f"{spec.distribution}=={spec.version}" if spec.distribution else "")
         entry = _read_cache(path).get(key) if use_cache and not recalibrate else None
         if entry and {"precision", "channels_last"} <= set(entry):
             source, calibration = "cache", entry
