@@ -319,7 +319,10 @@ class _AttendAndPoolCpu(torch.autograd.Function):
         ctx.nhwc = _is_nhwc(f)
         f = f.contiguous()
         pooled, arg = ops.mean_max(f)
-        a = torch.sigmoid(F.conv2d(pooled, w, b, padding=w.shape[-1] // 2)).contiguous()
+        # in f's dtype whatever autocast would choose: the kernels take one dtype throughout
+        with torch.autocast(f.device.type, enabled=False):
+            a = torch.sigmoid(F.conv2d(pooled, w.to(f.dtype), b.to(f.dtype), padding=w.shape[-1] // 2))
+        a = a.contiguous()
         out, pos = ops.attend_pool(f, a)
         ctx.ops = ops
         ctx.save_for_backward(f, pooled, w, a, arg, pos)
@@ -342,6 +345,11 @@ class _AttendAndPoolCpu(torch.autograd.Function):
         return grad, g_w, g_b, None
 
 
+def _compiling() -> bool:
+    is_compiling = getattr(torch.compiler, "is_compiling", None)  # torch >= 2.3
+    return bool(is_compiling and is_compiling())
+
+
 def _attend_and_pool(f: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``maxpool2x2(f * (1 + sigmoid(conv([mean_c f; max_c f]))))``, the fastest way available.
 
@@ -349,7 +357,7 @@ def _attend_and_pool(f: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch
     else, and on CUDA and under ``torch.compile`` (which traces torch ops), the
     torch ops of :class:`_AttendAndPool`.
     """
-    if f.device.type == "cpu" and not torch.compiler.is_compiling():
+    if f.device.type == "cpu" and not _compiling():
         ops = sam_kernels.cpu_ops()
         if ops is not None:
             return _AttendAndPoolCpu.apply(f, w, b, ops)

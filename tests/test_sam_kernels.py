@@ -121,6 +121,17 @@ def test_kernels_in_half_precision_are_as_close_to_float64_as_the_torch_ops(ops,
         assert err_mine <= 1.5 * err_torch + 1e-3 * scale, (name, err_mine, err_torch)
 
 
+def test_float32_maps_under_bf16_autocast_stay_float32(ops):
+    """A float32 map reaching the block inside autocast (e.g. a user's own autocast policy)."""
+    torch.manual_seed(8)
+    f = torch.randn(2, 8, 12, 12)
+    w, b = attention_weights(torch.float32, seed=8)
+    with torch.autocast("cpu", torch.bfloat16):
+        out = sam_msnet._attend_and_pool(f, w, b)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, sam_msnet._AttendAndPool.apply(f, w, b))
+
+
 def test_kernels_propagate_nan_like_the_torch_ops(ops):
     torch.manual_seed(5)
     f = torch.randn(2, 4, 8, 8, dtype=torch.float64)
