@@ -7,7 +7,7 @@ Every ratio compares two things timed in the same process, round-robin
 (A B B A ...), after a warm-up, as the median of the repetitions: on a shared,
 noisy machine only such ratios mean anything. Sections:
 
-(a) harness overhead: drivefx's PPO loop (``drivefx_core.trial.run_trial``:
+(a) harness overhead (7 alternated runs per side; ``--harness-repeats``): drivefx's PPO loop (``drivefx_core.trial.run_trial``:
     callbacks, checkpoints, CSV + TensorBoard logs) against a bare SB3 script
     with the same extractor, PPO settings, seeds and env (same computation);
     and PPO's update with drivefx's ``nature_cnn`` (``DrivefxExtractor``)
@@ -15,6 +15,8 @@ noisy machine only such ratios mean anything. Sections:
 (b) speed options: SB3's real ``PPO.train()`` on a filled rollout buffer, per
     extractor, with SB3 defaults (fp32, NCHW) against ``precision="auto",
     channels_last="auto"`` as decided by drivefx's calibration in this run.
+    Each extractor runs in a fresh process (``--in-process``: all in this one),
+    both sides interleaved there.
 (c) env: the paper scenario's steps/s against stock highway-env racetrack-v1
     with the same config (GrayscaleObservation 150x150, same scaling, weights,
     actions and opponents), random steering, 1 env and SubprocVecEnv.
@@ -224,6 +226,44 @@ def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, reca
     return rows
 
 
+def speed_ratios_per_process(names: list[str], argv: list[str]) -> list[dict[str, Any]]:
+    """Section (b) for each extractor in a fresh run of this script, rows merged in order.
+
+    One process per extractor, so that none is timed in the memory state another
+    left: glibc's malloc raises its mmap and trim thresholds after large frees,
+    and sam_msnet's 46 MB maps made nature_cnn's fp32 baseline ~10% faster when
+    it ran next (2.03x against 2.18-2.31x alone, 10:05 runs).
+    """
+    import subprocess
+
+    rows = []
+    keep = _strip_options(argv, {"--sections", "--extractors", "--out"}, {"--render"})
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in names:
+            out = Path(tmp) / f"{name}.json"
+            cmd = [sys.executable, str(Path(__file__).resolve()), *keep, "--sections", "b",
+                   "--extractors", name, "--in-process", "--out", str(out)]
+            log(f"(b) {name}: fresh process")
+            done = subprocess.run(cmd, stdout=subprocess.DEVNULL, check=False)
+            if done.returncode != 0:
+                raise RuntimeError(f"section (b) for {name} failed (exit {done.returncode}): {' '.join(cmd)}")
+            rows += json.loads(out.read_text(encoding="utf-8"))["speed"]
+    return rows
+
+
+def _strip_options(argv: list[str], with_value: set[str], flags: set[str]) -> list[str]:
+    """``argv`` without the given options (``--opt value``, ``--opt=value`` and bare flags)."""
+    out, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg in with_value:
+            skip = True
+        elif arg.split("=", 1)[0] not in with_value | flags:
+            out.append(arg)
+    return out
+
+
 # -- (c) env -------------------------------------------------------------------------------
 
 
@@ -430,6 +470,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--compile", action="store_true", help="also time the speed options + torch.compile in (b)")
     p.add_argument("--sections", default="abcde", help="which sections to run (default abcde)")
     p.add_argument("--extractors", default=",".join(SPEED_EXTRACTORS), help="extractors of section (b)")
+    p.add_argument("--in-process", action="store_true",
+                   help="time every extractor of (b) in this process (default: one fresh process each)")
+    p.add_argument("--harness-repeats", type=int, default=None,
+                   help="alternated runs per side in (a) (default 7; 3 quick): its ratio is small against the noise")
     p.add_argument("--omp-passive", action="store_true",
                    help="count OMP_WAIT_POLICY=PASSIVE among the speed options in (b) and (d): it helps "
                         "a lot when other processes compete for the cores and costs ~10%% on an idle machine")
@@ -459,13 +503,18 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if "a" in args.sections:
         log("(a) harness overhead")
-        result["harness"] = harness_overhead("nature_cnn", 256 if args.quick else 384, 128, repeats, device,
-                                             {"duration": 40})
+        harness_repeats = args.harness_repeats or (3 if args.quick else 7)
+        result["harness"] = harness_overhead("nature_cnn", 256 if args.quick else 384, 128, harness_repeats,
+                                             device, {"duration": 40})
         result["extractor_overhead"] = extractor_overhead(obs_shape, samples, repeats + 2, device)
     if "b" in args.sections:
-        result["speed"] = speed_ratios(args.extractors.split(","), obs_shape, samples, repeats + 2, device,
-                                       recalibrate=not args.use_cache, compile_too=args.compile,
-                                       sub_repeats=max(2, repeats - 1) if args.omp_passive else 0)
+        names = args.extractors.split(",")
+        if len(names) > 1 and not args.in_process:
+            result["speed"] = speed_ratios_per_process(names, argv if argv is not None else sys.argv[1:])
+        else:
+            result["speed"] = speed_ratios(names, obs_shape, samples, repeats + 2, device,
+                                           recalibrate=not args.use_cache, compile_too=args.compile,
+                                           sub_repeats=max(2, repeats - 1) if args.omp_passive else 0)
     if "c" in args.sections:
         result["env"] = []
         for n in sorted({1, cores}):
