@@ -265,6 +265,24 @@ class DrivefxExtractor(BaseFeaturesExtractor):
             return self.resolve_speed()
         return self._speed_settings
 
+    def runtime_info(self, device: Any = None) -> dict[str, Any]:
+        """What the backbone's code chose at run time on ``device`` (default: the parameters').
+
+        Merges the dicts returned by every backbone submodule that defines
+        ``runtime_info(device)`` (for example sam_msnet: C++ kernels or torch
+        ops); ``{}`` when none does. The trial records it in ``status.json``
+        under ``speed.implementation``: choices like these change float
+        rounding, not the function.
+        """
+        if device is None:
+            device = next(self.parameters()).device
+        info: dict[str, Any] = {}
+        for module in self.backbone.modules():
+            hook = getattr(module, "runtime_info", None)
+            if callable(hook):
+                info.update(hook(torch.device(device)))
+        return info
+
     def resolve_speed(self, device: Any = None, *, fused_adam: bool = False) -> dict[str, Any]:
         """Resolve the speed options for ``device`` (default: where the parameters are).
 

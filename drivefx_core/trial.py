@@ -547,7 +547,10 @@ class _TrialRun:
                 # what the speed options resolved to ("auto" is measured here, once):
                 # they change numerics, so every attempt records them
                 fused = bool(model.policy.optimizer.defaults.get("fused"))  # what SB3 built
-                speed = dict(model.policy.features_extractor.resolve_speed(fused_adam=fused))
+                extractor = model.policy.features_extractor
+                speed = dict(extractor.resolve_speed(fused_adam=fused))
+                if implementation := extractor.runtime_info():
+                    speed["implementation"] = implementation
                 speed["optimizer"] = {"requested": spec.extractor_kwargs.get("fused_adam", False),
                                       "fused_adam": fused}
                 self.write_status(phase="training", resumed_from=resumed_from,

@@ -448,6 +448,17 @@ class SamMsNet(nn.Module):
             n_in = n_out
         self.head = nn.Sequential(*layers)
 
+    def runtime_info(self, device: torch.device) -> dict[str, Any]:
+        """How the attention blocks run on ``device``: ``{"sam_block": "cpp" | "torch"}``.
+
+        On CPU this builds the C++ kernels if needed (see :mod:`.sam_kernels`);
+        recorded by drivefx in each trial's ``status.json``.
+        """
+        if not any(b.sam is not None for branch in self.branches.values() for b in branch):
+            return {}
+        cpp = device.type == "cpu" and sam_kernels.cpu_ops() is not None
+        return {"sam_block": "cpp" if cpp else "torch"}
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         feats = [torch.flatten(self.pool(branch(x)), 1) for branch in self.branches.values()]
         return self.head(torch.cat(feats, dim=1))

@@ -21,3 +21,21 @@ def test_trial_records_resolved_speed_settings(tmp_path):
     assert "bf16" in speed["numerics"]
     assert speed["fused_adam"] is True and speed["label"] == "bf16+channels_last+fused_adam"
     assert speed["optimizer"] == {"requested": True, "fused_adam": True}
+
+
+def test_trial_records_how_the_backbone_ran(tmp_path, monkeypatch):
+    """sam_msnet's blocks: C++ kernels or torch ops (DRIVEFX_SAM_KERNEL) end up in status.json."""
+    from drivefx_plugins import sam_kernels
+
+    def implementation(name: str) -> dict | None:
+        result = train(name, steps=64, seed=0, scenario="paper", out=tmp_path / name,
+                       overrides={**_overrides(), "ppo.n_steps": 64, "ppo.n_epochs": 1})
+        assert result.state == "done", result.error
+        return json.loads((tmp_path / name / "status.json").read_text())["speed"].get("implementation")
+
+    want = "cpp" if sam_kernels.cpu_ops() is not None else "torch"
+    assert implementation("sam_msnet") == {"sam_block": want}
+    monkeypatch.setenv(sam_kernels.ENV_VAR, "torch")
+    assert implementation("sam_msnet_3x3") == {"sam_block": "torch"}
+    assert implementation("sam_msnet_nosam") is None  # no attention: nothing to choose
+    assert implementation("nature_cnn") is None
