@@ -310,7 +310,9 @@ class _AttendAndPoolCpu(torch.autograd.Function):
     ``maxpool2x2(f * (1 + a))`` (keeping each output's window position as
     uint8). Backward: one pass for the attention conv's output gradient, the
     conv's gradients as in :class:`_AttendAndPool`, one pass writing ``f``'s
-    gradient. Works on NCHW and channels_last maps without layout copies.
+    gradient. The kernels take NCHW maps: a channels_last ``f`` is copied to
+    NCHW once and its gradient back once (their channels_last loops, tried
+    first, were slower than the copies).
     """
 
     @staticmethod
@@ -320,8 +322,9 @@ class _AttendAndPoolCpu(torch.autograd.Function):
         f = f.contiguous()
         pooled, arg = ops.mean_max(f)
         # in f's dtype whatever autocast would choose: the kernels take one dtype throughout
+        w = w.to(f.dtype)
         with torch.autocast(f.device.type, enabled=False):
-            a = torch.sigmoid(F.conv2d(pooled, w.to(f.dtype), b.to(f.dtype), padding=w.shape[-1] // 2))
+            a = torch.sigmoid(F.conv2d(pooled, w, b.to(f.dtype), padding=w.shape[-1] // 2))
         a = a.contiguous()
         out, pos = ops.attend_pool(f, a)
         ctx.ops = ops
