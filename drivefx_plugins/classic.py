@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from drivefx_core import BuildContext, ConfigError, ExtractorSpec, InputAdapterSpec, hookimpl
@@ -18,16 +19,70 @@ from drivefx_core import BuildContext, ConfigError, ExtractorSpec, InputAdapterS
 IMPALA_CHANNELS = (16, 32, 32)
 
 
+def _autocast_bf16_cpu() -> bool:
+    if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
+        return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") is torch.bfloat16
+    return torch.is_autocast_cpu_enabled() and torch.get_autocast_cpu_dtype() is torch.bfloat16
+
+
+class StemConv2d(nn.Conv2d):
+    """``nn.Conv2d`` for a strided first layer; under bf16 autocast on CPU, run space-to-depth.
+
+    A ``k x k`` convolution with stride ``s`` (``k`` a multiple of ``s``, no
+    padding) is the same function as a ``k/s x k/s`` stride-1 convolution of
+    the input rearranged into ``s x s`` blocks (``C * s * s`` channels) with the
+    weight rearranged alike. For NatureCNN's first layer on one grey channel
+    (8x8, stride 4) oneDNN's bf16 weight gradient takes 4.4-5.6 ms per
+    64-frame minibatch here, against 0.8-1.4 ms for the rearranged 16-channel
+    conv (forward about equal, 1.3 ms for the rearrangement): about 14% of
+    nature_cnn's bf16 PPO update. In fp32 the plain conv is the faster one on
+    this CPU, and on other devices nothing is known, so everywhere else this is
+    ``nn.Conv2d``. Same parameters and state-dict keys; same values, float
+    rounding order aside (tested against ``F.conv2d``).
+    """
+
+    def _space_to_depth_applies(self, x: torch.Tensor) -> bool:
+        (kh, kw), (sh, sw) = self.kernel_size, self.stride
+        return (
+            x.device.type == "cpu" and x.dim() == 4 and sh == sw > 1 and kh % sh == 0 and kw % sw == 0
+            and self.padding in ((0, 0), "valid") and self.dilation == (1, 1) and self.groups == 1
+            and _autocast_bf16_cpu()
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self._space_to_depth_applies(x):
+            return super().forward(x)
+        # the input in bf16 first, as autocast would cast it, so the rearranging copy is half the size
+        return space_to_depth_conv(x.to(torch.bfloat16), self.weight, self.bias, self.stride[0])
+
+
+def space_to_depth_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None,
+                        stride: int) -> torch.Tensor:
+    """``F.conv2d(x, weight, bias, stride)`` (no padding, kernel a multiple of ``stride``) as a
+    stride-1 conv of ``stride x stride`` pixel blocks stacked as channels (``c * s * s + i * s + j``,
+    stored channels_last) with the weight rearranged alike; differentiable in all inputs."""
+    s = stride
+    n_out, c, kh, kw = weight.shape
+    b, _, h, w = x.shape
+    ho, wo = (h - kh) // s + 1, (w - kw) // s + 1
+    hc, wc = (ho - 1) * s + kh, (wo - 1) * s + kw  # the rows and columns the conv reads
+    x = x[:, :, :hc, :wc].reshape(b, c, hc // s, s, wc // s, s).permute(0, 2, 4, 1, 3, 5)
+    x = x.reshape(b, hc // s, wc // s, c * s * s).permute(0, 3, 1, 2)
+    weight = weight.reshape(n_out, c, kh // s, s, kw // s, s).permute(0, 1, 3, 5, 2, 4)
+    return F.conv2d(x, weight.reshape(n_out, c * s * s, kh // s, kw // s), bias)
+
 
 def build_nature_cnn(ctx: BuildContext) -> nn.Sequential:
     """SB3's ``NatureCNN.cnn``: 32 8x8/4, 64 4x4/2, 64 3x3/1 convs, each with ReLU.
+
+    The first conv is a :class:`StemConv2d` (faster under bf16 autocast on CPU).
 
     The layer indices (0, 2, 4) match SB3's ``cnn.*`` keys. SB3's trailing
     ``nn.Flatten`` is core's (``DrivefxExtractor.flatten``, layout-aware under
     channels_last): the same function.
     """
     return nn.Sequential(
-        nn.Conv2d(ctx.in_channels, 32, kernel_size=8, stride=4, padding=0),
+        StemConv2d(ctx.in_channels, 32, kernel_size=8, stride=4, padding=0),
         nn.ReLU(),
         nn.Conv2d(32, 64, kernel_size=4, stride=2, padding=0),
         nn.ReLU(),

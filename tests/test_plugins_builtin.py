@@ -22,7 +22,7 @@ from torch import nn
 
 from drivefx_core import DrivefxError, build_extractor, get_registry
 from drivefx_core.errors import UnknownExtractorError
-from drivefx_plugins import sam_msnet, timm_models, torchvision_models
+from drivefx_plugins import classic, sam_msnet, timm_models, torchvision_models
 from drivefx_plugins.sam_msnet import SamBlock, SpatialAttention
 
 SAM_NAMES = ("sam_msnet", "sam_msnet_nosam", "sam_msnet_3x3", "sam_msnet_7x7")
@@ -332,6 +332,45 @@ def test_nature_cnn_is_sb3_naturecnn():
         ours.projection[0].load_state_dict(ref.linear[0].state_dict())
         x = torch.rand(2, *shape)
         torch.testing.assert_close(ours(x), ref(x))
+
+
+@pytest.mark.parametrize(("channels", "size", "kernel", "stride"),
+                         [(1, 150, 8, 4), (4, 64, 8, 4), (1, 85, 8, 4), (3, 31, 4, 2), (2, 20, 6, 3)])
+def test_space_to_depth_conv_is_the_strided_conv(channels, size, kernel, stride):
+    """Exact in float64 (values and every gradient), crops of sizes the stride does not divide."""
+    torch.manual_seed(9)
+    x = torch.randn(3, channels, size, size + 3, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(5, channels, kernel, kernel, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(5, dtype=torch.float64, requires_grad=True)
+    got = classic.space_to_depth_conv(x, w, b, stride)
+    want = F.conv2d(x, w, b, stride=stride)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    g = torch.randn_like(want)
+    for a, e in zip(torch.autograd.grad(got, (x, w, b), g), torch.autograd.grad(want, (x, w, b), g),
+                    strict=True):
+        torch.testing.assert_close(a, e, rtol=1e-12, atol=1e-12)
+
+
+def test_nature_cnn_stem_runs_space_to_depth_only_under_bf16_autocast_on_cpu():
+    torch.manual_seed(10)
+    ext = build_extractor("nature_cnn", space(1, 150, 150), features_dim=64)
+    stem = ext.backbone[0]
+    assert isinstance(stem, classic.StemConv2d) and isinstance(stem, nn.Conv2d)
+    x = torch.rand(4, 1, 150, 150, requires_grad=True)
+    assert torch.equal(stem(x), nn.Conv2d.forward(stem, x))  # fp32: plain nn.Conv2d
+    assert not stem._space_to_depth_applies(x)
+    with torch.autocast("cpu", torch.bfloat16):
+        assert stem._space_to_depth_applies(x)
+        got = stem(x)
+        want = nn.Conv2d.forward(stem, x)
+    assert got.dtype == want.dtype == torch.bfloat16
+    torch.testing.assert_close(got.float(), want.float(), rtol=2e-2, atol=2e-2)
+    g = torch.randn_like(got.float())
+    gw, gb = torch.autograd.grad(got.float(), (stem.weight, stem.bias), g)
+    rw, rb = torch.autograd.grad(want.float(), (stem.weight, stem.bias), g)
+    assert gw.dtype == torch.float32  # the parameters' gradients stay fp32
+    for a, e in ((gw, rw), (gb, rb)):
+        torch.testing.assert_close(a, e, rtol=2e-2, atol=2e-2 * e.abs().max().item())
 
 
 def test_impala_cnn_structure_and_channels():
