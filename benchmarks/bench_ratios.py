@@ -17,7 +17,8 @@ noisy machine only such ratios mean anything. Sections:
     channels_last="auto"`` as decided by drivefx's calibration in this run.
     Each extractor runs in a fresh process (``--in-process``: all in this one),
     both sides interleaved there.
-(c) env: the paper scenario's steps/s against stock highway-env racetrack-v1
+(c) env (5 alternated repetitions per side; ``--env-repeats``): the paper scenario's steps/s
+    against stock highway-env racetrack-v1
     with the same config (GrayscaleObservation 150x150, same scaling, weights,
     actions and opponents), random steering, 1 env and SubprocVecEnv.
     With ``--omp-passive``, also the same with ``OMP_WAIT_POLICY=PASSIVE``
@@ -474,6 +475,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="time every extractor of (b) in this process (default: one fresh process each)")
     p.add_argument("--harness-repeats", type=int, default=None,
                    help="alternated runs per side in (a) (default 7; 3 quick): its ratio is small against the noise")
+    p.add_argument("--env-repeats", type=int, default=None,
+                   help="alternated repetitions per side in (c) (default 5; --repeats quick): with 2 envs "
+                        "the workers and this process share the 2 cores with other users' load")
     p.add_argument("--omp-passive", action="store_true",
                    help="count OMP_WAIT_POLICY=PASSIVE among the speed options in (b) and (d): it helps "
                         "a lot when other processes compete for the cores and costs ~10%% on an idle machine")
@@ -517,9 +521,10 @@ def main(argv: list[str] | None = None) -> int:
                                            sub_repeats=max(2, repeats - 1) if args.omp_passive else 0)
     if "c" in args.sections:
         result["env"] = []
+        env_repeats = args.env_repeats or (repeats if args.quick else max(5, repeats))
         for n in sorted({1, cores}):
             log(f"(c) env paper vs stock, {n} env(s)")
-            result["env"].append(env_ratio(n, 100 if args.quick else 200, repeats))
+            result["env"].append(env_ratio(n, 100 if args.quick else 200, env_repeats))
     if "d" in args.sections:
         result["end_to_end"] = end_to_end(PAPER_EXTRACTORS, obs_shape, 32 if args.quick else 64, cores, device,
                                           args.omp_passive)
