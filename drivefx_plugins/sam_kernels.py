@@ -3,11 +3,12 @@
 The attention block of :mod:`drivefx_plugins.sam_msnet` is memory-bound on CPU:
 a dozen torch kernels each stream the full-size map. The four kernels in
 ``csrc/sam_block.cpp`` do the block's full-size work in four passes (two
-forward, two backward) for NCHW and channels_last maps, in float32, float64,
-bfloat16 and float16. They are built with :func:`torch.utils.cpp_extension.load`
-(a C++ compiler and ninja; about 20-30 s once, then cached in
-``$TORCH_EXTENSIONS_DIR``, by default ``~/.cache/torch_extensions``) the first
-time a block runs on a CPU tensor.
+forward, two backward) over NCHW maps, in float32, float64, bfloat16 and
+float16. They are built with :func:`torch.utils.cpp_extension.load` (a C++
+compiler and ninja; about 11 s once on the 2-core reference machine, then
+cached under ``$TORCH_EXTENSIONS_DIR``, by default
+``~/.cache/torch_extensions``) the first time a block runs on a CPU tensor.
+Later processes load the finished build directly (see :func:`_build`).
 
 ``DRIVEFX_SAM_KERNEL`` chooses:
 
@@ -22,9 +23,12 @@ a different order, so results agree to float rounding, not bit for bit.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
 import platform
+import sys
 import threading
 import warnings
 from pathlib import Path
@@ -68,27 +72,73 @@ def _capability() -> str:
     return torch.backends.cpu.get_cpu_capability()
 
 
-def _build() -> None:
+_STAMP = "drivefx-build.json"
+
+
+def _build_spec() -> tuple[str, Path, list[str], str]:
+    """``(name, build directory, cflags, key)`` of this machine's build.
+
+    The directory sits under torch's extension root (``$TORCH_EXTENSIONS_DIR``
+    or its default) and names the CPU capability, Python and torch, so one cache
+    shared by several machines or environments stays valid; ``key`` hashes the
+    source and the flags.
+    """
+    cpp_extension = _cpp_extension()
+    capability = _capability()
+    name = f"{BUILD_NAME}_{capability.lower()}"
+    # OpenMP: at::parallel_for runs its threads through the pragma in ATen's header;
+    # libgomp.so.1 resolves to the one torch has already loaded
+    cflags = ["-O3", "-fopenmp", *_VECTOR_FLAGS.get(capability, [])]
+    root = os.environ.get("TORCH_EXTENSIONS_DIR") or cpp_extension.get_default_build_root()
+    folder = f"{name}-py{sys.version_info[0]}{sys.version_info[1]}-torch{torch.__version__}"
+    digest = hashlib.sha256(SOURCE.read_bytes() + " ".join(cflags).encode()).hexdigest()[:16]
+    return name, Path(root) / folder, cflags, digest
+
+
+def _cpp_extension() -> Any:
     # importing cpp_extension logs a CUDA_HOME warning on CPU-only machines: not ours to show
     ext_log = logging.getLogger("torch.utils.cpp_extension")
     level = ext_log.level
     ext_log.setLevel(logging.ERROR)
     try:
         from torch.utils import cpp_extension
-
-        capability = _capability()
-        cpp_extension.load(
-            name=f"{BUILD_NAME}_{capability.lower()}",
-            sources=[str(SOURCE)],
-            # OpenMP: at::parallel_for runs its threads through the pragma in ATen's header;
-            # libgomp.so.1 resolves to the one torch has already loaded
-            extra_cflags=["-O3", "-fopenmp", *_VECTOR_FLAGS.get(capability, [])],
-            extra_ldflags=["-fopenmp"],
-            is_python_module=False,
-            verbose=False,
-        )
     finally:
         ext_log.setLevel(level)
+    return cpp_extension
+
+
+def _build() -> None:
+    """Load the kernels: straight from a finished build, else build them.
+
+    ``cpp_extension.load`` runs its build step (ninja, under a lock in the
+    build directory) in every process, even when nothing needs building; torch
+    before 2.14 waits forever on a lock file that a killed process left behind.
+    A finished build is loaded directly instead: its stamp names the source
+    and flags it was built from.
+    """
+    name, build_dir, cflags, key = _build_spec()
+    library = build_dir / f"{name}.so"
+    stamp = build_dir / _STAMP
+    try:
+        built = json.loads(stamp.read_text(encoding="utf-8")).get("key") == key and library.exists()
+    except (OSError, ValueError):
+        built = False
+    if built:
+        torch.ops.load_library(str(library))
+        return
+    build_dir.mkdir(parents=True, exist_ok=True)
+    _cpp_extension().load(
+        name=name,
+        sources=[str(SOURCE)],
+        extra_cflags=cflags,
+        extra_ldflags=["-fopenmp"],
+        build_directory=str(build_dir),
+        is_python_module=False,
+        verbose=False,
+    )
+    tmp = stamp.with_name(f"{_STAMP}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({"key": key, "source": str(SOURCE), "cflags": cflags}), encoding="utf-8")
+    os.replace(tmp, stamp)
 
 
 def cpu_ops() -> Any | None:

@@ -9,7 +9,11 @@ meets; and ``DRIVEFX_SAM_KERNEL`` must choose between them and the torch ops.
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -191,6 +195,16 @@ def test_network_trains_the_same_with_kernels_and_torch_ops(ops, monkeypatch):
     torch.testing.assert_close(loss_cpp, loss_torch, rtol=2e-2, atol=1e-3)
     for a, b in zip(grads_cpp, grads_torch, strict=True):
         torch.testing.assert_close(a, b, rtol=5e-2, atol=5e-2 * b.abs().max().item() + 1e-6)
+
+
+def test_a_finished_build_loads_without_the_toolchain(ops, tmp_path):
+    """A later process loads the built library directly: no compiler, no ninja, no build lock."""
+    name, build_dir, _, key = sam_kernels._build_spec()
+    assert json.loads((build_dir / "drivefx-build.json").read_text())["key"] == key
+    assert "torch" + torch.__version__ in build_dir.name and name in build_dir.name
+    env = dict(os.environ, PATH=str(tmp_path), DRIVEFX_SAM_KERNEL="cpp")  # neither g++ nor ninja
+    code = "from drivefx_plugins import sam_kernels; assert sam_kernels.cpu_ops() is not None"
+    subprocess.run([sys.executable, "-c", code], env=env, timeout=300, check=True)
 
 
 def test_a_failed_build_falls_back_with_one_warning_or_fails_when_required(tmp_path, monkeypatch):
