@@ -25,8 +25,8 @@ from drivefx_plugins import sam_kernels, sam_msnet
 from drivefx_plugins.sam_msnet import SamBlock, SamMsNet
 
 pytestmark = pytest.mark.skipif(
-    shutil.which("c++") is None and shutil.which("g++") is None,
-    reason="no C++ compiler: the kernels cannot be built here (the torch ops are used)",
+    (shutil.which("c++") is None and shutil.which("g++") is None) or shutil.which("ninja") is None,
+    reason="no C++ compiler or no ninja: the kernels cannot be built here (the torch ops are used)",
 )
 
 SHAPES = [(2, 8, 12, 10), (3, 4, 11, 9), (2, 16, 7, 7), (1, 3, 5, 6)]
