@@ -238,7 +238,7 @@ def speed_ratios_per_process(names: list[str], argv: list[str]) -> list[dict[str
     import subprocess
 
     rows = []
-    keep = _strip_options(argv, {"--sections", "--extractors", "--out"}, {"--render"})
+    keep = _strip_options(argv, {"--sections", "--extractors", "--out"})
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
             out = Path(tmp) / f"{name}.json"
@@ -252,15 +252,15 @@ def speed_ratios_per_process(names: list[str], argv: list[str]) -> list[dict[str
     return rows
 
 
-def _strip_options(argv: list[str], with_value: set[str], flags: set[str]) -> list[str]:
-    """``argv`` without the given options (``--opt value``, ``--opt=value`` and bare flags)."""
+def _strip_options(argv: list[str], options: set[str]) -> list[str]:
+    """``argv`` without the given value options (``--opt value`` and ``--opt=value``)."""
     out, skip = [], False
     for arg in argv:
         if skip:
             skip = False
-        elif arg in with_value:
+        elif arg in options:
             skip = True
-        elif arg.split("=", 1)[0] not in with_value | flags:
+        elif arg.split("=", 1)[0] not in options:
             out.append(arg)
     return out
 

@@ -19,10 +19,15 @@ from drivefx_core import BuildContext, ConfigError, ExtractorSpec, InputAdapterS
 IMPALA_CHANNELS = (16, 32, 32)
 
 
-def _autocast_bf16_cpu() -> bool:
-    if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
+if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
+
+    def _autocast_bf16_cpu() -> bool:
         return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") is torch.bfloat16
-    return torch.is_autocast_cpu_enabled() and torch.get_autocast_cpu_dtype() is torch.bfloat16
+
+else:
+
+    def _autocast_bf16_cpu() -> bool:
+        return torch.is_autocast_cpu_enabled() and torch.get_autocast_cpu_dtype() is torch.bfloat16
 
 
 class StemConv2d(nn.Conv2d):
@@ -34,20 +39,24 @@ class StemConv2d(nn.Conv2d):
     weight rearranged alike. For NatureCNN's first layer on one grey channel
     (8x8, stride 4) oneDNN's bf16 weight gradient takes 4.4-5.6 ms per
     64-frame minibatch here, against 0.8-1.4 ms for the rearranged 16-channel
-    conv (forward about equal, 1.3 ms for the rearrangement): about 14% of
-    nature_cnn's bf16 PPO update. In fp32 the plain conv is the faster one on
+    conv (forward about equal, 1.3 ms for the rearrangement): nature_cnn's bf16
+    PPO update is 6-10% faster with it. In fp32 the plain conv is the faster one on
     this CPU, and on other devices nothing is known, so everywhere else this is
     ``nn.Conv2d``. Same parameters and state-dict keys; same values, float
     rounding order aside (tested against ``F.conv2d``).
     """
 
-    def _space_to_depth_applies(self, x: torch.Tensor) -> bool:
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
         (kh, kw), (sh, sw) = self.kernel_size, self.stride
-        return (
-            x.device.type == "cpu" and x.dim() == 4 and sh == sw > 1 and kh % sh == 0 and kw % sw == 0
-            and self.padding in ((0, 0), "valid") and self.dilation == (1, 1) and self.groups == 1
-            and _autocast_bf16_cpu()
+        # the shape conditions, fixed at construction (forward only checks device and autocast)
+        self._rearrangeable = (
+            sh == sw > 1 and kh % sh == 0 and kw % sw == 0 and self.padding in ((0, 0), "valid")
+            and self.dilation == (1, 1) and self.groups == 1 and self.padding_mode == "zeros"
         )
+
+    def _space_to_depth_applies(self, x: torch.Tensor) -> bool:
+        return self._rearrangeable and x.device.type == "cpu" and x.dim() == 4 and _autocast_bf16_cpu()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self._space_to_depth_applies(x):

@@ -150,13 +150,25 @@ def cpu_ops() -> Any | None:
     chosen = mode()
     if chosen == "torch":
         return None
+    if not _built:  # called by every block's forward: the lock only until the first build is done
+        _build_once(chosen)
+    if _built["ops"] is None and chosen == "cpp":
+        raise RuntimeError(
+            f"sam_msnet: {ENV_VAR}=cpp but its C++ CPU kernels did not build ({_built['error']}); "
+            f"install g++ and ninja, or set {ENV_VAR}=auto to fall back to the torch ops."
+        )
+    return _built["ops"]
+
+
+def _build_once(chosen: str) -> None:
     with _lock:
         if not _built:
             try:
                 _build()
                 _built.update(ops=torch.ops.drivefx_sam, error=None)
             except Exception as exc:  # compiler, ninja, headers: any of them can be missing
-                reason = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+                lines = str(exc).strip().splitlines()
+                reason = f"{type(exc).__name__}: {lines[-1] if lines else ''}"
                 _built.update(ops=None, error=reason)
                 if chosen == "auto":
                     warnings.warn(
@@ -164,14 +176,8 @@ def cpu_ops() -> Any | None:
                         f"slower torch ops. Install g++ and ninja, or set {ENV_VAR}=torch to "
                         "skip the build.",
                         RuntimeWarning,
-                        stacklevel=2,
+                        stacklevel=3,
                     )
-    if _built["ops"] is None and chosen == "cpp":
-        raise RuntimeError(
-            f"sam_msnet: {ENV_VAR}=cpp but its C++ CPU kernels did not build ({_built['error']}); "
-            f"install g++ and ninja, or set {ENV_VAR}=auto to fall back to the torch ops."
-        )
-    return _built["ops"]
 
 
 def status() -> dict[str, Any]:
