@@ -559,7 +559,77 @@ def resolve_speed(
     }
 
 
+
+# -- "auto" resolved once, at planning -------------------------------------------
+
+#: The speed options that accept "auto" (precision/channels_last: the extractor's,
+#: fused_adam: the optimizer's, drivefx_core.optim).
+AUTO_OPTIONS: tuple[str, ...] = ("precision", "channels_last", "fused_adam")
+
+#: What a recorded decision depends on besides the model and its options: a
+#: decision is reused only on a machine with the same facts.
+_DECISION_MACHINE_KEYS: tuple[str, ...] = ("device", "device_name", "torch", "cpu_capability", "threads")
+
+#: Extractor options that are not backbone options (what the calibration builds with).
+_NOT_BUILD_OPTIONS = frozenset({"pretrained", "weights", "precision", "channels_last", "compile", "fused_adam"})
+
+
+def speed_request(extractor_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """The speed options an arm asked for (only the keys it sets)."""
+    return {k: extractor_kwargs[k] for k in AUTO_OPTIONS if k in extractor_kwargs}
+
+
+def resolve_auto_options(
+    extractor: str,
+    extractor_kwargs: Mapping[str, Any],
+    obs_shape: Sequence[int],
+    device: Any = "auto",
+    *,
+    torch_threads: int = 0,
+    recorded: Mapping[str, Any] | None = None,
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """``(concrete_kwargs, decision)``: every ``"auto"`` speed option of an arm made concrete.
+
+    A study calls this once per arm when it plans, so every seed of the arm runs
+    with the same values and the trial fingerprints cover them (a resumed trial
+    never re-decides on another machine). ``decision`` records what was asked,
+    what was chosen, on which machine, and how (``{"request", "concrete",
+    "machine", "source"}``); it is ``None`` when nothing was ``"auto"``.
+    ``recorded`` is an earlier decision (study.json): it is reused as it is when
+    the request and the machine facts match, so a wiped calibration cache cannot
+    flip a study half-way; otherwise the options are measured again
+    (:func:`resolve_speed`, cached) at the trial's thread count ``torch_threads``
+    (0: torch's default).
+    """
+    request = speed_request(extractor_kwargs)
+    if "auto" not in request.values():
+        return dict(extractor_kwargs), None
+    with threads(torch_threads or None):
+        facts = machine_info(device)
+    machine = {k: facts[k] for k in _DECISION_MACHINE_KEYS}
+    if recorded and recorded.get("request") == request and recorded.get("machine") == machine:
+        concrete, source = dict(recorded["concrete"]), "study record"
+    else:
+        build_kw = {k: v for k, v in extractor_kwargs.items() if k not in _NOT_BUILD_OPTIONS}
+        with threads(torch_threads or None):
+            settings = resolve_speed(
+                extractor, obs_shape,
+                precision=request.get("precision", "fp32"),
+                channels_last=request.get("channels_last", False),
+                device=device,
+                compile=bool(extractor_kwargs.get("compile", False)),
+                extractor_kwargs=build_kw,
+                fused_adam=request.get("fused_adam", False),
+            )
+        concrete = {k: settings[k] for k in request}
+        source = settings["source"]
+        if request.get("fused_adam") == "auto":
+            source = f"{source}; fused_adam: {settings['optimizer']['source']}"
+    decision = {"request": request, "concrete": concrete, "machine": machine, "source": source}
+    return {**extractor_kwargs, **concrete}, decision
+
 __all__ = [
+    "AUTO_OPTIONS",
     "CACHE_ENV_VAR",
     "PRECISIONS",
     "SPEED_DEFAULTS",
@@ -572,9 +642,11 @@ __all__ = [
     "interleaved",
     "machine_info",
     "policy_speed_kwargs",
+    "resolve_auto_options",
     "resolve_device",
     "resolve_speed",
     "set_threads",
+    "speed_request",
     "speed_kwargs",
     "threads",
     "train_step_fn",

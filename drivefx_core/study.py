@@ -56,6 +56,7 @@ from drivefx_core.provenance import (
     read_json,
     versions,
 )
+from drivefx_core.speed import resolve_auto_options
 from drivefx_core.trial import (
     TrialResult,
     TrialSpec,
@@ -114,6 +115,8 @@ class Arm:
     extractor: str
     pretrained: bool
     folder: str
+    #: how the arm's "auto" speed options were made concrete (None: none was "auto")
+    speed_decision: dict[str, Any] | None = None
 
 
 @dataclass
@@ -214,7 +217,10 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
 
     spec = get_registry().get(name)
     _check_option_names(spec.name, kwargs)
-    policy_kwargs(spec.name, net_arch=config.net_arch(), **dict(kwargs))
+    checked = dict(kwargs)
+    if checked.get("fused_adam") == "auto":  # a valid value; measured once at planning, not here
+        checked["fused_adam"] = False
+    policy_kwargs(spec.name, net_arch=config.net_arch(), **checked)
     if kwargs.get("pretrained") or kwargs.get("weights"):
         locate_weights(spec, kwargs.get("weights"))
     try:
@@ -301,8 +307,13 @@ def plan_study(
                     f"extractors.{n}: unknown extractor {n!r}.{did_you_mean(n, registry.names())}"
                 ) from None
     obs_space = _observation_space(cfg)
+    if out is None:
+        out = default_study_dir(cfg)
+    out_p = Path(out).expanduser()
+    recorded = _recorded_speed_decisions(out_p)
     arms: list[Arm] = []
     pre_args: dict[str, bool | None] = {}
+    arm_kwargs: dict[str, dict[str, Any]] = {}
     for name in names:
         want = cfg.study.pretrained
         has = registry.get(name).pretrained is not None
@@ -314,12 +325,12 @@ def plan_study(
         kwargs = cfg.extractor_kwargs(name, pretrained=pre_arg)
         validate_extractor(name, kwargs, cfg, obs_space)
         pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
-        arms.append(Arm(arm_label(name, pre), name, pre, arm_folder(name, pre)))
+        label = arm_label(name, pre)
+        kwargs, decision = _concrete_speed(name, label, kwargs, cfg, obs_space, recorded.get(label), out_p)
+        arms.append(Arm(label, name, pre, arm_folder(name, pre), decision))
         pre_args[name] = pre_arg
+        arm_kwargs[name] = kwargs
     seed_list = [check_trial_seed(cfg.study.first_seed + i) for i in range(cfg.study.seeds)]
-    if out is None:
-        out = default_study_dir(cfg)
-    out_p = Path(out).expanduser()
     argv = list(command) if command is not None else command_line()
     specs: list[TrialSpec] = []
     total = len(arms) * len(seed_list)
@@ -331,12 +342,54 @@ def plan_study(
                     pretrained=pre_args[a.extractor],
                     notices=notices, command=argv, progress=progress,
                     description=f"[{len(specs) + 1}/{total}] {a.label} seed {s}",
+                    extractor_kwargs=arm_kwargs[a.extractor], speed_decision=a.speed_decision,
                 )
             )
     plan = StudyPlan(out_p, cfg, arms, seed_list, specs, notices, study_settings(cfg), argv)
     _check_existing_study(plan)
     check_out_dir(out_p)
     return plan
+
+
+def _recorded_speed_decisions(out: Path) -> dict[str, dict[str, Any]]:
+    """The per-arm speed decisions an existing study.json holds (label -> decision)."""
+    old = read_json(out / STUDY_FILE) if out.is_dir() else None
+    if not isinstance(old, dict):
+        return {}
+    return {a["label"]: a["speed_decision"] for a in old.get("arms", [])
+            if isinstance(a, dict) and a.get("speed_decision") and "label" in a}
+
+
+def _concrete_speed(
+    name: str,
+    label: str,
+    kwargs: dict[str, Any],
+    cfg: Config,
+    obs_space: Any,
+    recorded: Mapping[str, Any] | None,
+    where: Path,
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """An arm's kwargs with "auto" speed options decided once, for every seed of the arm.
+
+    A study that already decided for this arm on another machine (or another
+    torch, thread count...) and now decides differently is refused, like any
+    other change of settings: its finished seeds ran with the recorded values.
+    """
+    concrete, decision = resolve_auto_options(
+        name, kwargs, tuple(obs_space.shape), cfg.ppo.device,
+        torch_threads=cfg.train.torch_threads, recorded=recorded,
+    )
+    if decision and recorded and recorded.get("request") == decision["request"] \
+            and recorded.get("concrete") != decision["concrete"]:
+        was, now = recorded["concrete"], decision["concrete"]
+        changes = ", ".join(f"{k}: {was.get(k)!r} -> {now.get(k)!r}" for k in now if was.get(k) != now.get(k))
+        pinned = " ".join(f"--set extractor.{k}={str(v).lower() if isinstance(v, bool) else v}"
+                          for k, v in was.items())
+        raise ConfigError(
+            f"{str(where)!r}: the 'auto' speed options of {label} now resolve differently ({changes}) "
+            f"than when its trials ran; to resume, pin them with {pinned}, or use another --out folder."
+        )
+    return concrete, decision
 
 
 def _check_existing_study(plan: StudyPlan) -> None:
@@ -389,7 +442,9 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
     old = read_json(path) or {}
     arms = {a["label"]: a for a in old.get("arms", [])}
     for a in plan.arms:
-        arms.setdefault(a.label, asdict(a))
+        rec = arms.setdefault(a.label, asdict(a))
+        if a.speed_decision and not rec.get("speed_decision"):
+            rec["speed_decision"] = a.speed_decision
     trials = {(t["label"], t["seed"]): t for t in old.get("trials", [])}
     for s in plan.specs:
         trials.setdefault(
@@ -520,13 +575,19 @@ def plan_train(
     cfg, notices = resolve_rollout(cfg)
     name = get_registry().get(extractor).name
     kwargs = cfg.extractor_kwargs(name)
-    validate_extractor(name, kwargs, cfg, _observation_space(cfg))
+    obs_space = _observation_space(cfg)
+    validate_extractor(name, kwargs, cfg, obs_space)
     pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
     if out is None:
         out = Path("runs") / f"{arm_folder(name, pre)}_seed{seed}"
+    out = Path(out).expanduser()
+    old = read_json(out / "config.json") if out.is_dir() else None
+    recorded = old.get("speed_decision") if isinstance(old, dict) else None
+    kwargs, decision = _concrete_speed(name, arm_label(name, pre), kwargs, cfg, obs_space, recorded, out)
     spec = make_trial_spec(
-        name, seed, Path(out).expanduser(), cfg, notices=notices,
+        name, seed, out, cfg, notices=notices,
         command=list(command) if command is not None else command_line(), progress=progress,
+        extractor_kwargs=kwargs, speed_decision=decision,
     )
     check_trial_folder(spec)
     check_out_dir(spec.out, what="trial folder")

@@ -95,6 +95,10 @@ class TrialSpec:
     :param command: the command line that asked for it.
     :param progress: draw a rich progress bar (only on a terminal).
     :param description: progress bar text.
+    :param speed_decision: how the arm's ``"auto"`` speed options became the concrete
+        values in ``extractor_kwargs`` (:func:`drivefx_core.speed.resolve_auto_options`),
+        or None when none was ``"auto"``. Recorded in config.json; the fingerprint
+        covers the concrete values.
     """
 
     extractor: str
@@ -107,6 +111,7 @@ class TrialSpec:
     command: tuple[str, ...] = ()
     progress: bool = False
     description: str = ""
+    speed_decision: Mapping[str, Any] | None = None
 
     @property
     def pretrained(self) -> bool:
@@ -131,6 +136,7 @@ class TrialSpec:
         d["config"] = dict(self.config)
         d["notices"] = list(self.notices)
         d["command"] = list(self.command)
+        d["speed_decision"] = dict(self.speed_decision) if self.speed_decision else None
         return d
 
     @classmethod
@@ -414,6 +420,7 @@ class _TrialRun:
                     "net_arch": cfg.net_arch(),
                 },
                 "notices": list(spec.notices),
+                "speed_decision": dict(spec.speed_decision) if spec.speed_decision else None,
                 "fingerprint": spec.fingerprint,
                 "settings": spec.settings(),
                 "config": cfg.to_dict(),
@@ -553,6 +560,8 @@ class _TrialRun:
                     speed["implementation"] = implementation
                 speed["optimizer"] = {"requested": spec.extractor_kwargs.get("fused_adam", False),
                                       "fused_adam": fused}
+                if spec.speed_decision:  # "auto", decided once for the arm when it was planned
+                    speed["planned"] = dict(spec.speed_decision)
                 self.write_status(phase="training", resumed_from=resumed_from,
                                   timesteps=int(model.num_timesteps), speed=speed)
                 logger = configure(str(self.out), ["csv", "tensorboard"])
@@ -653,9 +662,18 @@ def make_trial_spec(
     command: Sequence[str] = (),
     progress: bool = False,
     description: str = "",
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    speed_decision: Mapping[str, Any] | None = None,
 ) -> TrialSpec:
-    """A :class:`TrialSpec` for ``extractor``/``seed`` from a resolved config."""
-    kwargs = config.extractor_kwargs(extractor, pretrained=pretrained)
+    """A :class:`TrialSpec` for ``extractor``/``seed`` from a resolved config.
+
+    ``extractor_kwargs`` (default: the config's for this extractor) are the arm's
+    with its ``"auto"`` speed options already made concrete at planning, and
+    ``speed_decision`` says how (see :class:`TrialSpec`).
+    """
+    if extractor_kwargs is None:
+        extractor_kwargs = config.extractor_kwargs(extractor, pretrained=pretrained)
+    kwargs = dict(extractor_kwargs)
     pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
     return TrialSpec(
         extractor=extractor,
@@ -668,6 +686,7 @@ def make_trial_spec(
         command=tuple(str(c) for c in command),
         progress=progress,
         description=description,
+        speed_decision=dict(speed_decision) if speed_decision else None,
     )
 
 
