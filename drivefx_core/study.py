@@ -45,6 +45,7 @@ from drivefx_core.config import (
 )
 from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
 from drivefx_core.evaluation import env_options
+from drivefx_core.interrupt import stop_on_signals
 from drivefx_core.provenance import (
     atomic_write_json,
     atomic_write_text,
@@ -447,7 +448,7 @@ def run_study(
     """Run the plan's unfinished trials with ``executor`` and write the summary files."""
     executor = _executor(executor)
     write_study_record(plan)
-    with _study_lock(plan.out):
+    with stop_on_signals(), _study_lock(plan.out):
         try:
             executor.run(plan.specs, on_result)
         finally:

@@ -7,7 +7,7 @@ process or on another machine and get the same folder::
     <trial>/config.json      resolved config, extractor kwargs, seeds, fingerprint, notices
     <trial>/versions.json    python, torch, SB3, highway-env, gymnasium, drivefx, plugins
     <trial>/command.txt      the command line of every attempt, one per line
-    <trial>/status.json      state running|done|failed, error, timings, attempts
+    <trial>/status.json      state running|done|failed|interrupted, error, timings, attempts
     <trial>/progress.csv     SB3 logger (CSV); TensorBoard events next to it
     <trial>/eval_curve.csv   periodic evaluation: return and survival vs steps
     <trial>/checkpoints/     step_<N>.zip (+ .json meta), written atomically
@@ -39,6 +39,9 @@ from typing import Any
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, fingerprint_settings
 from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
+from drivefx_core.interrupt import Interrupted, stop_on_signals
+from drivefx_core.interrupt import describe as describe_interrupt
+from drivefx_core.interrupt import received as received_signal
 from drivefx_core.provenance import (
     atomic_save_model,
     atomic_write_json,
@@ -149,7 +152,7 @@ class TrialResult:
     extractor: str
     seed: int
     out: str
-    state: str  # done | failed | running (a folder whose trial never finished)
+    state: str  # done | failed | interrupted | running (a folder whose trial never finished)
     skipped: bool = False  # was already done: nothing trained
     resumed_from: int | None = None
     timesteps: int | None = None
@@ -301,14 +304,41 @@ def _callbacks():
 
         def _on_training_start(self) -> None:
             self.last = self.num_timesteps
+            self.consistent: tuple[int, float] | None = (self.num_timesteps, self.clock.train_seconds())
 
         def _on_rollout_start(self) -> None:
+            # the weights now match num_timesteps exactly (an update just ended): an
+            # interrupted rollout can still be checkpointed at this step (see interrupt_checkpoint)
+            self.consistent = (self.num_timesteps, self.clock.train_seconds())
             if self.freq and self.num_timesteps - self.last >= self.freq:
                 self.last = self.num_timesteps
                 self.trial.save_checkpoint(self.model, self.clock.train_seconds(), self.keep)
 
+        def _on_rollout_end(self) -> None:
+            self.consistent = None  # the update that follows changes the weights step by step
+
         def _on_step(self) -> bool:
             return True
+
+        def interrupt_checkpoint(self) -> int | None:
+            """On a stop signal: save the weights of the last finished update; its step or None.
+
+            The interrupted rollout's steps are dropped (a rerun collects them again), so
+            the checkpoint equals one written at that step. Nothing is saved during an
+            update (the weights are half updated) or when the step is saved already.
+            """
+            if self.consistent is None:
+                return None
+            steps, seconds = self.consistent
+            if steps <= 0 or any(n == steps for n, _ in checkpoints(self.trial.out)):
+                return steps if steps > 0 else None
+            now = self.model.num_timesteps
+            self.model.num_timesteps = steps
+            try:
+                self.trial.save_checkpoint(self.model, seconds, self.keep)
+            finally:
+                self.model.num_timesteps = now
+            return steps
 
     class PeriodicEval(BaseCallback):
         """Evaluate on the fixed eval seeds every ``freq`` env steps; rows go to eval_curve.csv."""
@@ -319,7 +349,12 @@ def _callbacks():
             self.deterministic, self.clock = deterministic, clock
 
         def _on_training_start(self) -> None:
-            self.last = self.num_timesteps
+            # count from the last evaluation on record, not from the resume step: a run
+            # stopped between a checkpoint and the evaluation at the same step does that
+            # evaluation when it resumes, as an uninterrupted run would have
+            done = [_step_of(r, "timesteps") for r in self.trial.curve if r.get("kind") == "periodic"]
+            done = [int(x) for x in done if x == x and x <= self.num_timesteps]
+            self.last = max(done, default=0)
 
         def _on_rollout_start(self) -> None:
             if self.freq and self.num_timesteps - self.last >= self.freq:
@@ -356,6 +391,7 @@ class _TrialRun:
         self.status: dict[str, Any] = read_json(self.out / STATUS_FILE) or {}
         self.curve: list[dict[str, Any]] = []
         self.clock = None
+        self.checkpointer = None  # the AtomicCheckpoint callback while training
 
     # -- files
     def write_status(self, **changes: Any) -> None:
@@ -384,6 +420,22 @@ class _TrialRun:
                 old.with_suffix(".json").unlink()
         self.write_status(timesteps=n, checkpoint=str(path.relative_to(self.out)),
                           train_seconds=round(train_seconds, 3))
+
+    def record_interruption(self, exc: BaseException) -> None:
+        """Mark the trial ``interrupted`` (with a checkpoint at the last update when quick)."""
+        why = describe_interrupt(exc)
+        saved = None
+        checkpointer = self.checkpointer
+        if checkpointer is not None and self.status.get("phase") == "training":
+            try:
+                saved = checkpointer.interrupt_checkpoint()
+            except BaseException:  # noqa: BLE001 - a second stop or a full disk: keep the older ones
+                saved = None
+        where = f" at step {saved:,} (checkpoint at that step)" if saved else (
+            f" while {self.status.get('phase')}" if self.status.get("phase") else "")
+        with contextlib.suppress(BaseException):
+            self.write_status(state="interrupted", finished=now_iso(),
+                              error=f"stopped by {why}{where}; rerun the same command to resume")
 
     def write_static_files(self) -> None:
         from drivefx_core.extractor import DrivefxExtractor
@@ -561,8 +613,10 @@ class _TrialRun:
                     cfg.train.steps, spec.description or f"{spec.label or spec.extractor} seed {spec.seed}",
                     enabled=spec.progress and cfg.train.progress and progress_enabled(),
                 )
+                self.checkpointer = AtomicCheckpoint(self, cfg.train.checkpoint_freq,
+                                                     cfg.train.keep_checkpoints, clock)
                 callbacks = CallbackList([
-                    AtomicCheckpoint(self, cfg.train.checkpoint_freq, cfg.train.keep_checkpoints, clock),
+                    self.checkpointer,
                     PeriodicEval(self, eval_env, cfg.eval.freq,
                                  eval_seeds(cfg.eval.periodic_episodes, cfg.eval.first_seed),
                                  cfg.eval.deterministic, clock),
@@ -600,18 +654,23 @@ class _TrialRun:
                 timesteps=int(model.num_timesteps), train_seconds=round(train_seconds, 3),
                 evaluation=ev.aggregates(),
             )
-        except KeyboardInterrupt:
-            self.write_status(state="failed", error="interrupted (KeyboardInterrupt); rerun to resume")
+        except BaseException as exc:
+            if isinstance(exc, Exception) and received_signal() is None:
+                msg = f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
+                atomic_write_text(self.out / ERROR_FILE, traceback.format_exc())
+                self.write_status(state="failed", error=msg, finished=now_iso())
+                return TrialResult(
+                    label=spec.label or spec.extractor, extractor=spec.extractor, seed=spec.seed,
+                    out=str(self.out), state="failed", resumed_from=self.status.get("resumed_from"),
+                    timesteps=self.status.get("timesteps"), error=msg,
+                )
+            # Ctrl-C, SIGTERM/SIGHUP (drivefx_core.interrupt), ray.cancel, a Ray worker's
+            # SystemExit, or an error caused by the stop (a SubprocVecEnv worker killed by
+            # the same signal): never leave the trial "running"
+            self.record_interruption(exc)
+            if isinstance(exc, Exception):
+                raise Interrupted(received_signal()) from exc
             raise
-        except Exception as exc:
-            msg = f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
-            atomic_write_text(self.out / ERROR_FILE, traceback.format_exc())
-            self.write_status(state="failed", error=msg, finished=now_iso())
-            return TrialResult(
-                label=spec.label or spec.extractor, extractor=spec.extractor, seed=spec.seed,
-                out=str(self.out), state="failed", resumed_from=self.status.get("resumed_from"),
-                timesteps=self.status.get("timesteps"), error=msg,
-            )
         finally:
             if progress is not None:
                 progress._on_training_end()
@@ -631,6 +690,8 @@ def run_trial(spec: TrialSpec | Mapping[str, Any]) -> TrialResult:
     imports what it needs, and writes the whole trial folder (see the module doc).
     A failure inside the trial is recorded (``status.json`` ``failed``, ``error.txt``)
     and returned as ``state="failed"``; a settings clash raises ``ConfigError``.
+    Ctrl-C, SIGTERM and SIGHUP mark it ``interrupted`` (with a checkpoint at the last
+    finished update) and propagate as ``KeyboardInterrupt``.
     """
     if not isinstance(spec, TrialSpec):
         spec = TrialSpec.from_dict(spec)
@@ -639,7 +700,8 @@ def run_trial(spec: TrialSpec | Mapping[str, Any]) -> TrialResult:
         res = read_result(spec.out, spec.label, spec.extractor, spec.seed)
         res.skipped = True
         return res
-    return _TrialRun(spec).run()
+    with stop_on_signals():  # SIGTERM/SIGHUP stop it like Ctrl-C (drivefx_core.interrupt)
+        return _TrialRun(spec).run()
 
 
 def make_trial_spec(

@@ -1,11 +1,14 @@
 """``drivefx``: the command group.
 
 Expected errors (:class:`~drivefx_core.errors.DrivefxError`) are printed as one
-line and exit with status 2; a traceback means a bug.
+line and exit with status 2; a traceback means a bug. Ctrl-C, SIGTERM and SIGHUP
+stop a run cleanly (trials marked ``interrupted``) and exit with 128 + the signal
+number (130, 143, 129).
 """
 
 from __future__ import annotations
 
+import signal
 import sys
 
 import click
@@ -17,6 +20,7 @@ from drivefx_core.cli.report import report_command
 from drivefx_core.cli.scenarios import scenarios_command
 from drivefx_core.cli.study import compare_command, evaluate_command, train_command
 from drivefx_core.errors import DrivefxError
+from drivefx_core.interrupt import Interrupted, received, signal_name, stop_on_signals
 
 
 class DrivefxGroup(click.Group):
@@ -24,13 +28,18 @@ class DrivefxGroup(click.Group):
 
     def invoke(self, ctx: click.Context):
         try:
-            return super().invoke(ctx)
+            with stop_on_signals():  # SIGTERM/SIGHUP take the Ctrl-C path below
+                return super().invoke(ctx)
         except DrivefxError as exc:
             click.echo(f"Error: {exc}", err=True)
             sys.exit(2)
-        except KeyboardInterrupt:
-            click.echo("Interrupted: finished trials are kept; rerun the same command to resume.", err=True)
-            sys.exit(130)
+        except KeyboardInterrupt as exc:
+            # libraries (Ray) may re-raise a stop signal's Interrupted as a plain KeyboardInterrupt
+            signum = exc.signum if isinstance(exc, Interrupted) else received()
+            by = f"Stopped by {signal_name(signum)}" if signum else "Interrupted"
+            click.echo(f"{by}: finished trials are kept; rerun the same command to resume.", err=True)
+            # the shell's convention: 128 + signal number (130 for Ctrl-C, 143 for SIGTERM)
+            sys.exit(128 + (signum or signal.SIGINT))
 
 
 @click.group(cls=DrivefxGroup, context_settings={"help_option_names": ["-h", "--help"]})

@@ -12,6 +12,10 @@ the trial folders are exactly those of a local run and resume the same way:
   retried: ``run_trial`` records it (``status.json`` failed, ``error.txt``) and the
   summary lists it, while the other trials go on.
 * finished trials are skipped in the driver (no task, no cluster if all are done).
+* Ctrl-C or SIGTERM/SIGHUP to the driver cancels the tasks (a ``KeyboardInterrupt`` in
+  each: the trial is marked ``interrupted`` and checkpointed), kills what is left after
+  ``STOP_GRACE_S`` seconds, and no trial stays ``running``. A worker that gets SIGTERM
+  itself (Ray exits it with ``SystemExit``) records the same and is retried.
 * while waiting, a rich live table shows each trial's state, steps and steps/s, read
   from the trial folders (``status.json``, ``progress.csv``).
 """
@@ -34,6 +38,7 @@ from typing import Any
 import torch.utils.flop_counter  # noqa: F401, E402  isort: skip
 
 from drivefx_core.errors import ConfigError, DrivefxError
+from drivefx_core.interrupt import stop_on_signals
 from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
 from drivefx_core.trial import (
     CONFIG_FILE,
@@ -48,6 +53,8 @@ from drivefx_core.trial import (
 
 RAY_EXTRA = "pip install 'drivefx[ray]'"
 DEFAULT_MAX_RETRIES = 3
+# seconds the trials get to record themselves interrupted before their workers are killed
+STOP_GRACE_S = 5.0
 # forwarded to every worker (runtime_env env_vars) when set in the driver
 FORWARDED_ENV_VARS = ("PYTHONPATH", "TORCH_HOME", "HF_HOME", "XDG_CACHE_HOME")
 FORWARDED_ENV_PREFIXES = ("DRIVEFX_",)
@@ -445,6 +452,10 @@ class RayExecutor:
             return [r for r in results if r is not None]
         started = self._connect(ray)
         refs: dict[Any, int] = {}
+        # ray.init replaced the driver's SIGTERM handler with sys.exit: ours again, so
+        # SIGTERM stops the trials like Ctrl-C (drivefx_core.interrupt)
+        stop = stop_on_signals(force=True)
+        stop.__enter__()
         try:
             resources = self._resources(ray, [specs[i] for i in todo], started)
             task = ray.remote(max_calls=1)(_run_trial_task)  # a fresh process per trial
@@ -472,14 +483,37 @@ class RayExecutor:
                     if live is not None:
                         live.update(board.table())
         except BaseException:
-            for ref in refs:  # interrupted: stop the trials (they resume on a rerun)
-                with contextlib.suppress(Exception):
-                    ray.cancel(ref, force=True)
+            self._stop(ray, refs, specs)  # interrupted: stop the trials (they resume on a rerun)
             raise
         finally:
+            with contextlib.suppress(Exception):
+                stop.__exit__(None, None, None)
             if started:
                 ray.shutdown()
         return [r for r in results if r is not None]
+
+    def _stop(self, ray: Any, refs: Mapping[Any, int], specs: Sequence[TrialSpec]) -> None:
+        """Stop running trials: a KeyboardInterrupt in each task first (the trial records
+        ``interrupted`` and a checkpoint), then, after ``STOP_GRACE_S``, kill what is left
+        and mark those trials ``interrupted`` from here, so none stays ``running``."""
+        for ref in refs:
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=False)
+        pending = list(refs)
+        with contextlib.suppress(BaseException):  # a second Ctrl-C: go straight to the kill
+            _, pending = ray.wait(pending, num_returns=len(pending), timeout=STOP_GRACE_S)
+        for ref in pending:
+            with contextlib.suppress(Exception):
+                ray.cancel(ref, force=True)
+        for i in refs.values():
+            folder = Path(specs[i].out)
+            status = read_json(folder / STATUS_FILE)
+            if status and status.get("state") == "running":
+                status.update(state="interrupted", finished=now_iso(), updated=now_iso(),
+                              error="stopped (the Ray task was cancelled); rerun the same command "
+                                    "to resume")
+                with contextlib.suppress(OSError):
+                    atomic_write_json(folder / STATUS_FILE, status)
 
 
 __all__ = [

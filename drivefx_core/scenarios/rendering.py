@@ -11,6 +11,11 @@ Two traps this module removes (see docs/scenarios.md, "Headless rendering"):
 * highway-env's default grey weights map the yellow ego (200, 200, 0) to 177 and
   the blue opponents (100, 200, 255) to 176. :data:`GREY_WEIGHTS` keeps ego,
   opponents, road and lane markings about 50 grey levels apart.
+* SDL, when pygame's display initialises, installs its own SIGTERM/SIGINT handlers
+  where the handler is still the default and turns the signal into an SDL_QUIT
+  event nobody reads: ``timeout``, Slurm, Kubernetes and Ray could not stop a run.
+  :func:`ensure_headless_video_driver` sets ``SDL_NO_SIGNAL_HANDLERS=1`` first, so
+  signals stay Python's (``drivefx_core.interrupt`` turns them into a clean stop).
 """
 
 from __future__ import annotations
@@ -32,6 +37,8 @@ ROAD_COLOR: tuple[int, int, int] = (100, 100, 100)  # WorldSurface.GREY (whole b
 MARKING_COLOR: tuple[int, int, int] = (255, 255, 255)  # WorldSurface.WHITE
 
 HEADLESS_DRIVER = "offscreen"
+#: SDL hint (read from the environment at ``SDL_Init``): leave signal handlers alone.
+NO_SIGNAL_HANDLERS = "SDL_NO_SIGNAL_HANDLERS"
 
 
 def grey_level(
@@ -50,10 +57,12 @@ def ensure_headless_video_driver(render_mode: str | None = None) -> str | None:
     * an unset variable becomes ``offscreen`` unless ``render_mode == "human"``
       (a window was asked for, so SDL may pick a real display).
     * any other value is left alone.
+    * ``SDL_NO_SIGNAL_HANDLERS`` defaults to ``1`` (SDL would swallow SIGTERM).
 
     Call it before the first highway-env viewer is created (``make_env`` and the
     drivefx env constructors do). The variable is process-wide.
     """
+    os.environ.setdefault(NO_SIGNAL_HANDLERS, "1")  # inherited by SubprocVecEnv workers too
     current = os.environ.get("SDL_VIDEODRIVER")
     if current == "dummy":
         logger.warning(

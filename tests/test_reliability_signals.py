@@ -1,0 +1,182 @@
+"""Real stop signals on real runs: SIGTERM/SIGHUP stop a compare like Ctrl-C, and it resumes.
+
+Each test starts a real ``drivefx compare`` (tiny settings: 64x64 frames, 5 s
+episodes, rollouts of 64 steps), waits until it trains past a checkpoint, sends a
+real signal, and checks: the run exits within 10 s with 128 + the signal number,
+the trial says ``interrupted`` (never ``running``), a checkpoint is there, no
+process of the run is left, and the same command resumes from that checkpoint.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+SETS = [
+    "ppo.n_steps=64",
+    "ppo.n_epochs=2",
+    "eval.episodes=1",
+    "eval.freq=64",
+    "eval.periodic_episodes=1",
+    "env.config.duration=5",
+    "env.config.observation.observation_shape=[64, 64]",
+    "train.checkpoint_freq=64",
+    "train.torch_threads=1",
+    "extractor.features_dim=32",
+]
+STOP_WITHIN_S = 10.0
+
+
+def _args(out: Path, steps: int, *extra: str) -> list[str]:
+    sets = [a for s in SETS for a in ("--set", s)]
+    return ["compare", "nature_cnn", "--steps", str(steps), "--seeds", "1", "--out", str(out),
+            "--no-report", "--no-progress", *sets, *extra]
+
+
+def _env() -> dict[str, str]:
+    env = {**os.environ, "DRIVEFX_NO_PROGRESS": "1", "SDL_VIDEODRIVER": "offscreen"}
+    env.pop("SDL_NO_SIGNAL_HANDLERS", None)  # drivefx itself must keep SDL's handler out
+    return env
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    exe = Path(sys.executable).with_name("drivefx")
+    # own session: the test can find (and finally kill) every process of the run
+    return subprocess.Popen([str(exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=_env(), start_new_session=True)
+
+
+def _status(trial: Path) -> dict:
+    try:
+        return json.loads((trial / "status.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _checkpoint_steps(trial: Path) -> list[int]:
+    return sorted(int(p.stem.split("_")[1]) for p in (trial / "checkpoints").glob("step_*.zip"))
+
+
+def _wait_training(proc: subprocess.Popen, trial: Path, past: int, timeout: float = 240) -> dict:
+    """Wait until the trial trains past ``past`` steps with a checkpoint on disk."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        st = _status(trial)
+        if st.get("phase") == "training" and int(st.get("timesteps") or 0) >= past \
+                and _checkpoint_steps(trial):
+            return st
+        if proc.poll() is not None:
+            pytest.fail(f"the run ended before it could be stopped: {proc.communicate()}")
+        time.sleep(0.05)
+    pytest.fail("the trial never reached the training phase")
+
+
+def _session_pids(sid: int) -> list[int]:
+    """Live processes of session ``sid`` (zombies excluded)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[3]) == sid and fields[0] != "Z":
+            out.append(int(d.name))
+    return out
+
+
+def _stop(proc: subprocess.Popen, sig: int, *, group: bool) -> tuple[float, str]:
+    """Send ``sig`` (to the whole session like ``timeout``, or to the run only, like ``kill``)."""
+    t0 = time.monotonic()
+    (os.killpg if group else os.kill)(proc.pid, sig)
+    try:
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    return time.monotonic() - t0, err
+
+
+def _no_process_left(sid: int, within: float = 10.0) -> list[int]:
+    deadline = time.time() + within
+    while (left := _session_pids(sid)) and time.time() < deadline:
+        time.sleep(0.1)
+    for pid in left:  # never leave anything behind, even when the test fails
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    return left
+
+
+def _check_interrupted(trial: Path, signame: str) -> dict:
+    st = _status(trial)
+    assert st["state"] == "interrupted", st
+    assert signame in st["error"] and "rerun the same command to resume" in st["error"], st
+    return st
+
+
+def test_sigterm_stops_a_real_compare_and_its_env_workers_and_the_rerun_resumes(tmp_path):
+    """``kill PID`` reaches the run only: its two SubprocVecEnv workers must end too."""
+    out = tmp_path / "study"
+    trial = out / "nature_cnn" / "seed_0"
+    args = _args(out, 768, "--set", "train.n_envs=2", "--set", "ppo.n_steps=32")
+    proc = _start(args)
+    _wait_training(proc, trial, past=128)
+    assert len(_session_pids(proc.pid)) >= 3  # the run and its env workers
+    took, err = _stop(proc, signal.SIGTERM, group=False)
+    assert took < STOP_WITHIN_S, (took, err)
+    assert proc.returncode == 128 + signal.SIGTERM, (proc.returncode, err)
+    assert "Traceback" not in err and "Stopped by SIGTERM" in err, err
+    st = _check_interrupted(trial, "SIGTERM")
+    stopped_at = _checkpoint_steps(trial)[-1]
+    assert stopped_at >= 128 and st["timesteps"] == stopped_at
+    assert not (out / "study.lock").exists()  # the lock was released
+    assert _no_process_left(proc.pid) == []
+    # the same command resumes from the checkpoint written when it was stopped
+    rerun = _start(args)
+    _, err = rerun.communicate(timeout=240)
+    assert rerun.returncode == 0, err
+    st = _status(trial)
+    assert st["state"] == "done" and st["resumed_from"] == stopped_at and st["attempts"] == 2
+
+
+def test_sighup_to_the_whole_run_stops_it(tmp_path):
+    """A signal to every process of the run, as a closed terminal (or ``timeout``) sends."""
+    out = tmp_path / "study"
+    trial = out / "nature_cnn" / "seed_0"
+    proc = _start(_args(out, 1280))
+    _wait_training(proc, trial, past=128)
+    took, err = _stop(proc, signal.SIGHUP, group=True)
+    assert took < STOP_WITHIN_S, (took, err)
+    assert proc.returncode == 128 + signal.SIGHUP, (proc.returncode, err)
+    assert "Traceback" not in err and "Stopped by SIGHUP" in err, err
+    _check_interrupted(trial, "SIGHUP")
+    assert _no_process_left(proc.pid) == []
+
+
+def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "study"
+    trial = out / "nature_cnn" / "seed_0"
+    proc = _start(_args(out, 448, "--executor", "ray"))
+    _wait_training(proc, trial, past=128)
+    took, err = _stop(proc, signal.SIGTERM, group=False)
+    assert took < STOP_WITHIN_S, (took, err)
+    assert proc.returncode == 143, (proc.returncode, err)
+    assert "Traceback" not in err, err
+    _check_interrupted(trial, "")  # the task was cancelled: KeyboardInterrupt inside it
+    assert _checkpoint_steps(trial)
+    assert _no_process_left(proc.pid, within=20) == []  # Ray's own processes included
+    rerun = _start(_args(out, 448))  # either executor resumes the other's study
+    _, err = rerun.communicate(timeout=240)
+    assert rerun.returncode == 0, err
+    st = _status(trial)
+    assert st["state"] == "done" and st["resumed_from"] >= 128
