@@ -45,6 +45,7 @@ from drivefx_core.config import (
 )
 from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
 from drivefx_core.evaluation import env_options
+from drivefx_core.integrity import check_trial
 from drivefx_core.interrupt import stop_on_signals
 from drivefx_core.provenance import (
     atomic_write_json,
@@ -127,6 +128,8 @@ class StudyPlan:
     notices: list[str] = field(default_factory=list)
     settings: dict[str, Any] = field(default_factory=dict)
     command: list[str] = field(default_factory=list)
+    repairs: list[str] = field(default_factory=list)  # one line per file a rerun repaired
+    recovered: dict[str, Any] = field(default_factory=dict)  # study.json rebuilt from trial folders
 
     @property
     def pending(self) -> list[TrialSpec]:
@@ -352,9 +355,11 @@ def _check_existing_study(plan: StudyPlan) -> None:
             "wait for it or stop it first."
         )
     old = read_json(out / STUDY_FILE)
-    if old is None:
-        if (out / STUDY_FILE).exists():
-            raise ConfigError(f"{str(out / STUDY_FILE)!r} is unreadable; use another --out folder.")
+    if old is not None and not isinstance(old, dict):
+        old = None
+    if old is None and ((out / STUDY_FILE).exists() or any(out.glob("*/seed_*/status.json"))):
+        _recover_study_record(plan)  # damaged or deleted: the trial folders say what it held
+    elif old is None:
         if (out / "config.json").exists():
             raise ConfigError(
                 f"{str(out)!r} is a trial folder (drivefx train); give the study its own --out folder."
@@ -373,6 +378,52 @@ def _check_existing_study(plan: StudyPlan) -> None:
         )
     for spec in plan.specs:
         check_trial_folder(spec)
+        damage = check_trial(spec.out)
+        if damage.damaged:
+            plan.repairs.append(
+                f"{spec.label} seed {spec.seed}: {damage.describe()}; this run will {damage.plan_text()}."
+            )
+
+
+def _recover_study_record(plan: StudyPlan) -> None:
+    """``study.json`` is unreadable: rebuild it from the trial folders when they agree with
+    the requested settings (the damaged file goes to ``damaged/``); else one-line error."""
+    out = plan.out
+    want = fingerprint(fingerprint_settings(plan.config))
+    planned = {str(Path(s.out).relative_to(out)) for s in plan.specs}
+    arms: dict[str, dict[str, Any]] = {}
+    trials: list[dict[str, Any]] = []
+    for cfg_path in sorted(out.glob("*/seed_*/config.json")):
+        meta = read_json(cfg_path)
+        folder = str(cfg_path.parent.relative_to(out))
+        if not isinstance(meta, dict) or "settings" not in meta:
+            continue  # a damaged trial config: check_trial_folder judges the planned ones
+        kwargs = plan.config.extractor_kwargs(meta.get("extractor", ""),
+                                              pretrained=True if meta.get("pretrained") else None)
+        same = fingerprint(meta["settings"].get("config")) == want and (
+            folder in planned or fingerprint(dict(meta.get("extractor_kwargs", {}))) == fingerprint(kwargs))
+        if not same:
+            diffs = diff_keys(meta["settings"].get("config", {}), fingerprint_settings(plan.config))
+            what = "; ".join(diffs[:2]) or "extractor options differ"
+            raise ConfigError(
+                f"{str(out / STUDY_FILE)!r} is {'unreadable' if (out / STUDY_FILE).exists() else 'missing'} "
+                f"and trial {folder} was made with other "
+                f"settings ({what}): rerun with its settings to rebuild study.json, or use another "
+                "--out folder."
+            )
+        label = meta.get("label") or meta.get("extractor")
+        arms.setdefault(label, {"label": label, "extractor": meta.get("extractor"),
+                                "pretrained": bool(meta.get("pretrained")),
+                                "folder": str(Path(folder).parent)})
+        trials.append({"label": label, "extractor": meta.get("extractor"), "seed": meta.get("seed"),
+                       "folder": folder, "fingerprint": meta.get("fingerprint")})
+    plan.recovered = {"arms": list(arms.values()), "trials": trials,
+                      "seeds": sorted({t["seed"] for t in trials})}
+    why = "unreadable" if (out / STUDY_FILE).exists() else "missing"
+    plan.repairs.append(
+        f"{STUDY_FILE} is {why}: rebuilt from the {len(trials)} trial folder(s) that match these "
+        f"settings (the damaged file is kept in {out / 'damaged'})."
+    )
 
 
 def _host() -> str:
@@ -387,7 +438,13 @@ def _host() -> str:
 def write_study_record(plan: StudyPlan) -> dict[str, Any]:
     """Create or extend ``study.json`` (arms, seeds and trials are the union over runs)."""
     path = plan.out / STUDY_FILE
-    old = read_json(path) or {}
+    old = read_json(path)
+    if not isinstance(old, dict):
+        if path.exists():  # damaged (plan_study checked the trial folders): keep it aside
+            from drivefx_core.integrity import move_aside
+
+            move_aside(plan.out, STUDY_FILE)
+        old = plan.recovered
     arms = {a["label"]: a for a in old.get("arms", [])}
     for a in plan.arms:
         arms.setdefault(a.label, asdict(a))
@@ -784,6 +841,15 @@ def evaluate_run(
             f"{str(run)!r} has no model.zip (training did not finish); rerun its train/compare "
             "command to resume it."
         )
+    from drivefx_core.integrity import model_problem
+
+    status = read_json(run / "status.json")
+    expected = ((status or {}).get("checksums") or {}).get("model.zip") if isinstance(status, dict) else None
+    if why := model_problem(model_path, expected):
+        raise ConfigError(
+            f"{str(model_path)!r} is {why}; rerun the train/compare command that made it: it "
+            "retrains the model from the trial's newest checkpoint (the damaged file is kept)."
+        )
     _positive_int(episodes, "--episodes")
     cfg = Config.from_dict(meta["config"])
     n = episodes or cfg.eval.episodes
@@ -792,8 +858,17 @@ def evaluate_run(
         if out.is_dir():
             raise ConfigError(f"--out {str(out)!r} is a folder; pass a .json file path.")
         check_out_dir(out.parent if str(out.parent) else ".", what="folder of --out")
-    with loading_saved_model():
-        model = PPO.load(model_path, device="cpu")
+    try:
+        with loading_saved_model():
+            model = PPO.load(model_path, device="cpu")
+    except DrivefxError:
+        raise
+    except Exception as exc:  # a zip that passes its CRCs but does not load
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ConfigError(
+            f"{str(model_path)!r} cannot be loaded ({type(exc).__name__}: {first[:200]}); rerun the "
+            "train/compare command that made it to retrain it from its newest checkpoint."
+        ) from None
     ev = evaluate(
         model, cfg.env.scenario, seeds=eval_seeds(n, cfg.eval.first_seed),
         env_options=env_options(cfg.env.stack_size, cfg.env.config),

@@ -39,6 +39,7 @@ from typing import Any
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, fingerprint_settings
 from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
+from drivefx_core.integrity import check_trial, move_aside, rebuilt_status, sha256_file
 from drivefx_core.interrupt import Interrupted, stop_on_signals
 from drivefx_core.interrupt import describe as describe_interrupt
 from drivefx_core.interrupt import received as received_signal
@@ -159,6 +160,8 @@ class TrialResult:
     train_seconds: float | None = None
     evaluation: dict[str, Any] | None = field(default=None)  # Evaluation aggregates
     error: str | None = None
+    note: str | None = None  # what this run did besides training: re-evaluated, repaired
+
 
     @property
     def done(self) -> bool:
@@ -169,32 +172,37 @@ class TrialResult:
 
 
 def is_done(folder: str | os.PathLike) -> bool:
-    """A finished trial: ``status.json`` says done and ``evaluation.json`` exists."""
-    folder = Path(folder)
-    status = read_json(folder / STATUS_FILE) or {}
-    return status.get("state") == "done" and (folder / EVALUATION_FILE).is_file()
+    """A finished, verified trial: ``status.json`` says done, ``evaluation.json`` is
+    readable and ``model.zip`` is intact (checksums; :mod:`drivefx_core.integrity`)."""
+    return check_trial(folder).done
 
 
 def read_result(folder: str | os.PathLike, label: str = "", extractor: str = "", seed: int = -1) -> TrialResult:
-    """The result recorded in a trial folder (``state`` ``missing`` if it has none)."""
+    """The result recorded in a trial folder (``state`` ``missing`` if it has none,
+    ``damaged`` if it finished once and a file of it is damaged now)."""
     folder = Path(folder)
-    status = read_json(folder / STATUS_FILE) or {}
-    cfg = read_json(folder / CONFIG_FILE) or {}
-    ev = read_json(folder / EVALUATION_FILE) if is_done(folder) else None
-    agg = None
-    if ev is not None:
-        agg = Evaluation.from_dict(ev).aggregates()
+    check = check_trial(folder)
+    status = check.status or {}
+    cfg = read_json(folder / CONFIG_FILE)
+    cfg = cfg if isinstance(cfg, dict) else {}
+    agg = Evaluation.from_dict(check.evaluation).aggregates() if check.done else None
+    state = status.get("state", "missing") if status else "missing"
+    error = status.get("error")
+    if check.damaged:
+        state, error = "damaged", f"{check.describe()}; rerun the same command to {check.plan_text()}"
+    ev = check.evaluation or {}
     return TrialResult(
-        label=cfg.get("label", label),
-        extractor=cfg.get("extractor", extractor),
-        seed=cfg.get("seed", seed),
+        label=cfg.get("label", ev.get("label", label)),
+        extractor=cfg.get("extractor", ev.get("extractor", extractor)),
+        seed=cfg.get("seed", ev.get("seed", seed)),
         out=str(folder),
-        state=status.get("state", "missing") if status else "missing",
+        state=state,
         resumed_from=status.get("resumed_from"),
         timesteps=status.get("timesteps"),
-        train_seconds=status.get("train_seconds"),
+        train_seconds=status.get("train_seconds", ev.get("train_seconds")),
         evaluation=agg,
-        error=status.get("error"),
+        error=error,
+        note=status.get("note"),
     )
 
 
@@ -208,13 +216,37 @@ def check_trial_folder(spec: TrialSpec) -> None:
             f"{str(out)!r} is a study folder (it has study.json); give the trial its own --out folder."
         )
     old = read_json(out / CONFIG_FILE)
-    if old is None:
-        if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
+    if not isinstance(old, dict) or "fingerprint" not in old:
+        if not (out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir())):
+            return
+        if not any((out / n).exists() for n in (CONFIG_FILE, STATUS_FILE, EVALUATION_FILE, MODEL_FILE,
+                                                 CHECKPOINT_DIR)):
             raise ConfigError(
                 f"{str(out)!r} is not empty and holds no drivefx trial (no readable config.json); "
                 "use a new or empty --out folder."
             )
-        return
+        # config.json is damaged: the other files record the fingerprint too; when they
+        # agree with this trial, run_trial writes config.json again
+        witnesses = {n: (read_json(out / n) or {}) for n in (STATUS_FILE, EVALUATION_FILE)}
+        prints = {n: w.get("fingerprint") for n, w in witnesses.items()
+                  if isinstance(w, dict) and w.get("fingerprint")}
+        if prints and all(f == spec.fingerprint for f in prints.values()):
+            return
+        why = "missing" if not (out / CONFIG_FILE).exists() else "unreadable"
+        if prints:
+            raise ConfigError(
+                f"{str(out)!r} holds a trial with other settings ({CONFIG_FILE} is {why}; "
+                f"{' and '.join(prints)} record another fingerprint); rerun with the same settings "
+                "to resume it, or use another --out folder."
+            )
+        if (out / CHECKPOINT_DIR).exists() and not (out / STATUS_FILE).exists() \
+                and not (out / EVALUATION_FILE).exists():
+            return  # only checkpoints left: resuming from them is all that can be done
+        raise ConfigError(
+            f"{str(out)!r}: {CONFIG_FILE} is {why} and no other file of the trial records its "
+            f"settings ({STATUS_FILE}, {EVALUATION_FILE} are unreadable too); restore {CONFIG_FILE} "
+            "from a backup, or move the folder aside to train this trial again."
+        )
     if old.get("fingerprint") != spec.fingerprint:
         from drivefx_core.provenance import diff_keys
 
@@ -241,12 +273,12 @@ def checkpoints(folder: str | os.PathLike) -> list[tuple[int, Path]]:
 
 def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
     try:
-        text = path.read_text(encoding="utf-8")
-    except OSError:
+        text = path.read_text(encoding="utf-8", errors="replace")
+        reader = csv.DictReader(io.StringIO(text.replace("\0", "")))
+        rows = [r for r in reader if None not in r and all(v is not None for v in r.values())]
+        return list(reader.fieldnames or []), rows
+    except (OSError, csv.Error):  # a damaged log: nothing readable in it
         return [], []
-    reader = csv.DictReader(io.StringIO(text))
-    rows = [r for r in reader if None not in r and all(v is not None for v in r.values())]
-    return list(reader.fieldnames or []), rows
 
 
 def _write_csv(path: Path, fields: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> None:
@@ -383,8 +415,10 @@ class _TrialRun:
         "mean_steps", "crash_rate", "off_road_rate", "time_limit_rate", "train_seconds",
     ]
 
-    def __init__(self, spec: TrialSpec) -> None:
+    def __init__(self, spec: TrialSpec, *, reevaluate: bool = False, note: str | None = None) -> None:
         self.spec = spec
+        self.reevaluate = reevaluate  # model.zip is intact, evaluation.json was damaged
+        self.note = note
         self.out = Path(spec.out)
         self.cfg = Config.from_dict(spec.config)
         self.scenario = self.cfg.env.scenario
@@ -437,7 +471,7 @@ class _TrialRun:
             self.write_status(state="interrupted", finished=now_iso(),
                               error=f"stopped by {why}{where}; rerun the same command to resume")
 
-    def write_static_files(self) -> None:
+    def write_static_files(self, *, command: bool = True) -> None:
         from drivefx_core.extractor import DrivefxExtractor
 
         spec, cfg = self.spec, self.cfg
@@ -471,6 +505,8 @@ class _TrialRun:
                 "config": cfg.to_dict(),
             },
         )
+        if not command:  # a repair: the versions and command lines of the run that made it stay
+            return
         atomic_write_json(self.out / VERSIONS_FILE, versions())
         line = format_command(spec.command) if spec.command else "(python API)"
         prev = ""
@@ -568,10 +604,11 @@ class _TrialRun:
             "finished": None,
             "timesteps": prev.get("timesteps", 0),
             "resumed_from": None,
-            "trained": bool(prev.get("trained")) and (self.out / MODEL_FILE).is_file(),
+            "trained": (bool(prev.get("trained")) or self.reevaluate) and (self.out / MODEL_FILE).is_file(),
             "train_seconds": prev.get("train_seconds"),
             "eval_seconds": None,
             "error": None,
+            "note": self.note,
         }
         self.write_status()
         if cfg.train.torch_threads:
@@ -584,7 +621,9 @@ class _TrialRun:
         try:
             eval_env = make_env(self.scenario, **opts)
             if self.status["trained"]:
-                # killed while evaluating: the final model is there
+                # killed while evaluating, or evaluation.json damaged: the final model is there
+                if self.note is None:
+                    self.note = "re-evaluated from model.zip (training had finished before the stop)"
                 with loading_saved_model():
                     model = PPO.load(self.out / MODEL_FILE, device=cfg.ppo.device)
                 self.curve = _read_csv(self.out / EVAL_CURVE_FILE)[1]
@@ -593,6 +632,9 @@ class _TrialRun:
             else:
                 vec_env = make_vec_env(self.scenario, cfg.train.n_envs, seed=train_env_seed(spec.seed), **opts)
                 model, resumed_from, before = self.build_or_load(vec_env)
+                if self.note is not None and self.note.startswith("retrain"):
+                    self.note += (f" from checkpoint step {resumed_from:,}" if resumed_from
+                                  else " from scratch (no readable checkpoint)")
                 self.prepare_logs(resumed_from)
                 Clock, AtomicCheckpoint, PeriodicEval = _callbacks()
                 self.clock = clock = Clock(before)
@@ -641,18 +683,24 @@ class _TrialRun:
                           env=eval_env, deterministic=cfg.eval.deterministic)
             eval_seconds = time.perf_counter() - t0
             self.add_curve_row(int(model.num_timesteps), ev, "final", train_seconds)
+            model_sha = sha256_file(self.out / MODEL_FILE)
+            # the fingerprint and the model's checksum here too: status.json can be rebuilt
+            # from this record if it is lost (drivefx_core.integrity)
             record = {**ev.to_dict(), "label": spec.label or spec.extractor, "extractor": spec.extractor,
                       "seed": spec.seed, "train_seconds": round(train_seconds, 3),
-                      "eval_seconds": round(eval_seconds, 3)}
+                      "eval_seconds": round(eval_seconds, 3), "fingerprint": spec.fingerprint,
+                      "model_sha256": model_sha}
             atomic_write_json(self.out / EVALUATION_FILE, record)
             self.write_status(state="done", phase="done", finished=now_iso(),
-                              eval_seconds=round(eval_seconds, 3),
+                              eval_seconds=round(eval_seconds, 3), note=self.note,
+                              checksums={MODEL_FILE: model_sha,
+                                         EVALUATION_FILE: sha256_file(self.out / EVALUATION_FILE)},
                               wall_seconds_last_attempt=round(time.perf_counter() - t_start, 3))
             return TrialResult(
                 label=spec.label or spec.extractor, extractor=spec.extractor, seed=spec.seed,
                 out=str(self.out), state="done", resumed_from=self.status.get("resumed_from"),
                 timesteps=int(model.num_timesteps), train_seconds=round(train_seconds, 3),
-                evaluation=ev.aggregates(),
+                evaluation=ev.aggregates(), note=self.note,
             )
         except BaseException as exc:
             if isinstance(exc, Exception) and received_signal() is None:
@@ -696,12 +744,64 @@ def run_trial(spec: TrialSpec | Mapping[str, Any]) -> TrialResult:
     if not isinstance(spec, TrialSpec):
         spec = TrialSpec.from_dict(spec)
     check_trial_folder(spec)
-    if is_done(spec.out):
-        res = read_result(spec.out, spec.label, spec.extractor, spec.seed)
-        res.skipped = True
+    out = Path(spec.out)
+    check = check_trial(out)
+    config_note = _repair_config(spec) if check.was_done else None
+    if check.done:
+        res = read_result(out, spec.label, spec.extractor, spec.seed)
+        notes = [n for n in (config_note, _repair_curve(out, check.evaluation)) if n]
+        res.skipped, res.note = True, "; ".join(notes) or None
         return res
+    run = _TrialRun(spec)
+    if check.damaged:
+        # a finished trial with a damaged file: repair it from what is intact, and say so
+        what = check.describe()
+        if check.plan == "rebuild-status":
+            move_aside(out, STATUS_FILE)
+            atomic_write_json(out / STATUS_FILE, rebuilt_status(check, spec.fingerprint,
+                                                                Config.from_dict(spec.config).train.steps))
+            res = read_result(out, spec.label, spec.extractor, spec.seed)
+            res.skipped = True
+            res.note = f"repaired: {what}; rebuilt it from evaluation.json (nothing retrained)"
+            return res
+        if check.plan == "re-evaluate":
+            move_aside(out, EVALUATION_FILE)
+            run = _TrialRun(spec, reevaluate=True, note=f"re-evaluated from model.zip ({what})")
+        else:
+            for name in (MODEL_FILE, EVALUATION_FILE):
+                move_aside(out, name)
+            run = _TrialRun(spec, note=f"retrained ({what})")
     with stop_on_signals():  # SIGTERM/SIGHUP stop it like Ctrl-C (drivefx_core.interrupt)
-        return _TrialRun(spec).run()
+        return run.run()
+
+
+def _repair_curve(out: Path, record: Mapping[str, Any] | None) -> str | None:
+    """A finished trial's ``eval_curve.csv`` without its final row: rewrite that row from
+    ``evaluation.json`` and keep the readable periodic rows (the damaged file is kept)."""
+    fields, rows = _read_csv(out / EVAL_CURVE_FILE)
+    if record is None or (fields == _TrialRun.CURVE_FIELDS and any(r.get("kind") == "final" for r in rows)):
+        return None
+    kept = [r for r in rows if fields == _TrialRun.CURVE_FIELDS and r.get("kind") == "periodic"]
+    why = "missing" if not (out / EVAL_CURVE_FILE).exists() else "damaged"
+    move_aside(out, EVAL_CURVE_FILE)
+    ev = Evaluation.from_dict(record)
+    final = {"timesteps": int(record.get("timesteps") or 0), "kind": "final", **ev.aggregates(),
+             "train_seconds": record.get("train_seconds", "")}
+    _write_csv(out / EVAL_CURVE_FILE, _TrialRun.CURVE_FIELDS, [*kept, final])
+    return (f"repaired: {EVAL_CURVE_FILE} was {why}; rewrote its final row from evaluation.json "
+            f"({len(kept)} periodic row(s) kept)")
+
+
+def _repair_config(spec: TrialSpec) -> str | None:
+    """Write ``config.json`` again when it is damaged (check_trial_folder vouched for the spec)."""
+    out = Path(spec.out)
+    old = read_json(out / CONFIG_FILE)
+    if isinstance(old, dict) and old.get("fingerprint") == spec.fingerprint:
+        return None
+    why = "missing" if not (out / CONFIG_FILE).exists() else "unreadable"
+    move_aside(out, CONFIG_FILE)
+    _TrialRun(spec).write_static_files(command=False)
+    return f"repaired: {CONFIG_FILE} was {why}; rewrote it from the requested settings (nothing retrained)"
 
 
 def make_trial_spec(

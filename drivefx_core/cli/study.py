@@ -6,6 +6,7 @@ anything trains; the ``drivefx`` group prints it as one line (exit status 2).
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -59,11 +60,16 @@ def _fmt(x: Any, nd: int = 2) -> str:
 def _result_line(res) -> str:
     where = f"{res.label} seed {res.seed}"
     if res.state != "done":
-        return f"  FAILED  {where}: {res.error} (see {res.out}/error.txt)"
+        word = {"interrupted": "STOPPED", "damaged": "DAMAGED"}.get(res.state, "FAILED")
+        see = f" (see {res.out}/error.txt)" if os.path.isfile(os.path.join(res.out, "error.txt")) \
+            and res.state == "failed" else ""
+        return f"  {word:<7} {where}: {res.error}{see}"
     ev = res.evaluation or {}
     tag = "skipped (done before)" if res.skipped else (
         f"resumed from step {res.resumed_from}" if res.resumed_from else "trained"
     )
+    if res.note:  # re-evaluated or repaired: never call that "trained"
+        tag = res.note
     return (
         f"  done    {where}: return {_fmt(ev.get('mean_return'))}, survival "
         f"{_fmt(ev.get('mean_survival_s'), 1)} s, crash {_fmt(ev.get('crash_rate'))}, "
@@ -144,6 +150,8 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
         command=sys.argv, progress=progress,
     )
     _echo_notices(plan.notices)
+    for line in plan.repairs:
+        click.echo(f"Repair: {line}")
     n, todo = len(plan.specs), len(plan.pending)
     click.echo(
         f"Study {plan.out}: {len(plan.arms)} extractor(s) x {len(plan.seeds)} seed(s) = {n} trial(s) "

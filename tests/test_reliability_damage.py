@@ -1,0 +1,191 @@
+"""Damage each file of a finished study in turn; the rerun repairs it and loses nothing.
+
+One real study (nature_cnn x 3 seeds, a few hundred steps at 64x64) is trained
+once. Each test copies it, damages one file of seed 0, 1 and 2 (truncated, random
+bytes, deleted), reruns the same ``drivefx compare`` and checks what it says and
+what is on disk: a result that was intact is unchanged, a repair says which it
+was (rebuilt, re-evaluated or retrained) in one line, the damaged file is kept
+in ``damaged/``, and the study never has to be thrown away.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from drivefx_core.integrity import check_trial, sha256_file
+
+SETS = [
+    "ppo.n_steps=64",
+    "ppo.n_epochs=1",
+    "eval.episodes=1",
+    "eval.freq=64",
+    "eval.periodic_episodes=1",
+    "env.config.duration=5",
+    "env.config.observation.observation_shape=[64, 64]",
+    "train.checkpoint_freq=64",
+    "train.torch_threads=1",
+    "extractor.features_dim=32",
+]
+STEPS = 128
+SEEDS = (0, 1, 2)
+MODES = ("truncated", "garbage", "deleted")  # seed 0, 1, 2
+
+
+def _compare(out: Path):
+    from drivefx_core.cli.main import cli
+
+    args = ["compare", "nature_cnn", "--steps", str(STEPS), "--seeds", str(len(SEEDS)),
+            "--out", str(out), "--no-report", "--no-progress"]
+    return CliRunner().invoke(cli, args + [a for s in SETS for a in ("--set", s)])
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    out = tmp_path_factory.mktemp("damage") / "study"
+    res = _compare(out)
+    assert res.exit_code == 0, res.output
+    return out
+
+
+def _trial(out: Path, seed: int) -> Path:
+    return out / "nature_cnn" / f"seed_{seed}"
+
+
+def _damage(path: Path, mode: str) -> None:
+    if mode == "deleted":
+        shutil.rmtree(path) if path.is_dir() else path.unlink()
+        return
+    data = path.read_bytes()
+    if mode == "truncated":
+        path.write_bytes(data[: len(data) // 2])
+    else:
+        path.write_bytes(os.urandom(max(64, len(data))))
+
+
+def _evaluation(trial: Path) -> dict:
+    ev = json.loads((trial / "evaluation.json").read_text())
+    return {k: ev[k] for k in ("mean_return", "mean_survival_s", "crash_rate", "per_episode")}
+
+
+def _rerun_with(finished: Path, tmp_path: Path, name: str):
+    """Copy the study, damage ``name`` in seed k with MODES[k], rerun; (out, before, result)."""
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    before = {s: _evaluation(_trial(out, s)) for s in SEEDS}
+    sums = {s: sha256_file(_trial(out, s) / "model.zip") for s in SEEDS}
+    for seed, mode in zip(SEEDS, MODES, strict=True):
+        _damage(_trial(out, seed) / name, mode)
+    res = _compare(out)
+    assert res.exit_code == 0, res.output
+    assert "Traceback" not in res.output
+    for s in SEEDS:
+        assert check_trial(_trial(out, s)).done, (s, check_trial(_trial(out, s)).problems)
+    return out, before, sums, res.output
+
+
+def _lines(output: str, needle: str) -> list[str]:
+    return [ln for ln in output.splitlines() if needle in ln]
+
+
+def test_damaged_evaluation_is_re_evaluated_from_the_model(finished, tmp_path):
+    out, before, sums, output = _rerun_with(finished, tmp_path, "evaluation.json")
+    for s in SEEDS:
+        assert _evaluation(_trial(out, s)) == before[s]  # the same model on the same seeds
+        assert sha256_file(_trial(out, s) / "model.zip") == sums[s]  # nothing retrained
+    lines = _lines(output, "re-evaluated from model.zip")
+    assert len(lines) == 3 and all("done" in ln for ln in lines), output
+    assert "Repair: nature_cnn seed 0: evaluation.json is" in output
+    assert len(list((_trial(out, 0) / "damaged").glob("evaluation.json.*"))) == 1  # kept
+
+
+def test_damaged_model_is_retrained_from_its_checkpoint(finished, tmp_path):
+    out, before, sums, output = _rerun_with(finished, tmp_path, "model.zip")
+    lines = _lines(output, "retrained (model.zip is")
+    assert len(lines) == 3 and all("from checkpoint step 64" in ln for ln in lines), output
+    for s in SEEDS:
+        st = json.loads((_trial(out, s) / "status.json").read_text())
+        assert st["state"] == "done" and st["resumed_from"] == 64 and st["timesteps"] == STEPS
+        # the result it replaced is kept next to it
+        assert list((_trial(out, s) / "damaged").glob("evaluation.json.*"))
+    assert list((_trial(out, 0) / "damaged").glob("model.zip.*"))  # the truncated model too
+
+
+def test_damaged_status_is_rebuilt_and_nothing_is_retrained(finished, tmp_path):
+    out, before, sums, output = _rerun_with(finished, tmp_path, "status.json")
+    for s in SEEDS:
+        assert _evaluation(_trial(out, s)) == before[s]
+        assert sha256_file(_trial(out, s) / "model.zip") == sums[s]
+        st = json.loads((_trial(out, s) / "status.json").read_text())
+        assert st["state"] == "done" and st["timesteps"] == STEPS and st["train_seconds"] > 0
+    assert len(_lines(output, "rebuilt it from evaluation.json (nothing retrained)")) == 3, output
+
+
+def test_damaged_trial_config_is_rewritten(finished, tmp_path):
+    out, before, sums, output = _rerun_with(finished, tmp_path, "config.json")
+    for s in SEEDS:
+        assert _evaluation(_trial(out, s)) == before[s]
+        cfg = json.loads((_trial(out, s) / "config.json").read_text())
+        assert cfg["seed"] == s and cfg["extractor"] == "nature_cnn"
+    assert len(_lines(output, "config.json was")) == 3, output
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_damaged_study_record_is_rebuilt_from_the_trials(finished, tmp_path, mode):
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    _damage(out / "study.json", mode)
+    res = _compare(out)
+    assert res.exit_code == 0, res.output
+    why = "missing" if mode == "deleted" else "unreadable"
+    assert f"Repair: study.json is {why}: rebuilt from the 3 trial folder(s)" in res.output
+    assert "3 done already, 0 to run" in res.output
+    study = json.loads((out / "study.json").read_text())
+    assert [t["seed"] for t in study["trials"]] == list(SEEDS)
+    assert "| nature_cnn | 3/3 |" in (out / "summary.md").read_text()
+
+
+def test_a_study_record_that_cannot_be_rebuilt_is_explained_in_one_line(finished, tmp_path):
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    _damage(out / "study.json", "garbage")
+    from drivefx_core.cli.main import cli
+
+    args = ["compare", "nature_cnn", "--steps", str(STEPS), "--seeds", "3", "--out", str(out),
+            "--no-report", *[a for s in SETS for a in ("--set", s)], "--set", "ppo.gamma=0.9"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 2
+    assert "study.json' is unreadable and trial nature_cnn/seed_0 was made with other settings" \
+        in res.output and "ppo.gamma" in res.output, res.output
+
+
+def test_damaged_eval_curve_gets_its_final_row_back(finished, tmp_path):
+    out, before, sums, output = _rerun_with(finished, tmp_path, "eval_curve.csv")
+    for s in SEEDS:
+        rows = (_trial(out, s) / "eval_curve.csv").read_text().splitlines()
+        assert rows[0].startswith("timesteps,kind") and rows[-1].startswith(f"{STEPS},final,")
+    assert len(_lines(output, "eval_curve.csv was")) == 3, output
+
+
+@pytest.mark.parametrize("name", ["progress.csv", "checkpoints"])
+def test_damaged_logs_and_checkpoints_of_a_finished_trial_change_nothing(finished, tmp_path, name):
+    """Neither is part of a result: the trials stay done and nothing is retrained."""
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    if name == "checkpoints":
+        ckpts = sorted((_trial(out, 0) / "checkpoints").glob("*.zip"))
+        _damage(ckpts[0], "truncated")
+        _damage(sorted((_trial(out, 1) / "checkpoints").glob("*.zip"))[0], "garbage")
+        _damage(_trial(out, 2) / "checkpoints", "deleted")
+    else:
+        for seed, mode in zip(SEEDS, MODES, strict=True):
+            _damage(_trial(out, seed) / name, mode)
+    res = _compare(out)
+    assert res.exit_code == 0, res.output
+    assert "3 done already, 0 to run" in res.output
+    assert len(_lines(res.output, "skipped (done before)")) == 3, res.output
