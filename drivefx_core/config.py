@@ -37,6 +37,8 @@ PAPER_EXTRACTORS: tuple[str, ...] = ("sam_msnet", "mobilenet_v3_small", "squeeze
 # episode j uses eval.first_seed + j (>= EVAL_SEED_FLOOR): the two never overlap.
 TRAIN_SEED_STRIDE = 1000
 MAX_TRIAL_SEED = 999
+# 10 billion steps: about 12 days at 10,000 steps/s; more is a typo, not an experiment
+MAX_TRAIN_STEPS = 10**10
 EVAL_SEED_FLOOR = 1_000_000
 
 
@@ -248,6 +250,12 @@ def load_file(path: str | os.PathLike) -> dict[str, Any]:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"config file {str(p)!r} cannot be read: {exc.strerror}.") from None
+    except UnicodeDecodeError as exc:
+        line = p.read_bytes()[: exc.start].count(b"\n") + 1
+        raise ConfigError(
+            f"config file {str(p)!r} is not UTF-8 text (byte 0x{exc.object[exc.start]:02x} on line "
+            f"{line}); save it as UTF-8."
+        ) from None
     suffix = p.suffix.lower()
     try:
         if suffix == ".toml":
@@ -261,6 +269,9 @@ def load_file(path: str | os.PathLike) -> dict[str, Any]:
                 data = yaml.safe_load(text)
     except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        mark = getattr(exc, "problem_mark", None)
+        if mark is not None:  # YAML: say what and where, as TOML's message does
+            first = f"{getattr(exc, 'problem', None) or first} (at line {mark.line + 1}, column {mark.column + 1})"
         raise ConfigError(f"config file {str(p)!r} is not valid {suffix.lstrip('.') or 'TOML/YAML'}: {first}") from None
     if data is None:
         return {}
@@ -342,6 +353,33 @@ def _opt(conv):
 def _check(cond: bool, key: str, rule: str, v: Any) -> None:
     if not cond:
         raise ConfigError(f"{key} must be {rule}, got {v!r}.")
+
+
+def check_device(device: str, what: str = "ppo.device") -> None:
+    """Refuse a CUDA device this machine does not have (SB3 would train on the CPU silently).
+
+    Called where the trial runs and at planning for local runs; not in :meth:`Config.from_dict`,
+    so a trial trained on a GPU can still be read and evaluated on a CPU machine.
+    """
+    if device in (None, "auto"):
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise ConfigError(f"{what} must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}.") from None
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ConfigError(
+                f"{what}={device!r} but torch sees no CUDA GPU on this machine (SB3 would train on "
+                "the CPU and record 'cuda'); use 'auto' or 'cpu'."
+            )
+        if dev.index is not None and dev.index >= count:
+            raise ConfigError(f"{what}={device!r} but this machine has {count} CUDA GPU(s) (cuda:0..{count - 1}).")
+    elif dev.type not in ("cpu", "cuda", "mps"):
+        raise ConfigError(f"{what} must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}.")
 
 
 def _device(key: str, v: Any) -> str:
@@ -434,7 +472,8 @@ def _check_ranges(c: Config) -> None:
     if p.target_kl is not None:
         _check(p.target_kl > 0, "ppo.target_kl", "> 0 or null", p.target_kl)
     _check(p.stats_window_size >= 1, "ppo.stats_window_size", ">= 1", p.stats_window_size)
-    _check(t.steps >= 1, "train.steps (--steps)", "a positive integer", t.steps)
+    _check(1 <= t.steps <= MAX_TRAIN_STEPS, "train.steps (--steps)",
+           f"a positive integer up to {MAX_TRAIN_STEPS:,}", t.steps)
     _check(1 <= t.n_envs <= TRAIN_SEED_STRIDE, "train.n_envs", f"in [1, {TRAIN_SEED_STRIDE}]", t.n_envs)
     _check(t.checkpoint_freq >= 0, "train.checkpoint_freq", ">= 0 (0 = no checkpoints)", t.checkpoint_freq)
     _check(t.keep_checkpoints >= 1, "train.keep_checkpoints", ">= 1", t.keep_checkpoints)
@@ -447,10 +486,12 @@ def _check_ranges(c: Config) -> None:
         f">= {EVAL_SEED_FLOOR} (training seeds stay below it)", e.first_seed,
     )
     _check(s.seeds >= 1, "study.seeds (--seeds)", "a positive integer", s.seeds)
-    _check(
-        0 <= s.first_seed and s.first_seed + s.seeds - 1 <= MAX_TRIAL_SEED,
-        "study.first_seed + study.seeds - 1", f"in [0, {MAX_TRIAL_SEED}]", s.first_seed,
-    )
+    last = s.first_seed + s.seeds - 1
+    if not (0 <= s.first_seed and last <= MAX_TRIAL_SEED):
+        raise ConfigError(
+            f"the study's seeds must lie in [0, {MAX_TRIAL_SEED}]: study.first_seed={s.first_seed} with "
+            f"study.seeds={s.seeds} (--seeds) gives seeds {s.first_seed}..{last}; lower one of them."
+        )
     _check(bool(s.extractors), "study.extractors", "a non-empty list", s.extractors)
     if c.env.stack_size is not None:
         _check(c.env.stack_size >= 1, "env.stack_size", ">= 1 or null", c.env.stack_size)
@@ -660,7 +701,7 @@ def resolve_rollout(config: Config) -> tuple[Config, list[str]]:
     steps, n_envs = c.train.steps, c.train.n_envs
     rollout = c.ppo.n_steps * n_envs
     if steps < rollout:
-        n_steps = max(math.ceil(steps / n_envs), 2 if n_envs == 1 else 1)
+        n_steps = max(-(-steps // n_envs), 2 if n_envs == 1 else 1)  # integer ceil: no float rounding
         notices.append(
             f"ppo.n_steps reduced from {c.ppo.n_steps} to {n_steps}: {steps} steps is less than one "
             f"rollout of {c.ppo.n_steps} x {n_envs} env(s)."
@@ -674,9 +715,9 @@ def resolve_rollout(config: Config) -> tuple[Config, list[str]]:
         )
         c.ppo.batch_size = rollout
     if steps % rollout:
-        total = math.ceil(steps / rollout) * rollout
+        total = -(-steps // rollout) * rollout
         notices.append(
-            f"PPO trains whole rollouts: train.steps={steps} becomes {total} steps "
+            f"PPO trains whole rollouts: train.steps={steps:,} becomes {total:,} steps "
             f"({total // rollout} rollouts of {rollout})."
         )
     return c, notices

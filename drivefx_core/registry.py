@@ -93,7 +93,18 @@ class Registry:
 
     def _load_entry_points(self) -> None:
         seen: set[str] = set()
-        for ep in md.entry_points(group=ENTRY_POINT_GROUP):
+        eps = list(md.entry_points(group=ENTRY_POINT_GROUP))
+        allowed = os.environ.get(PLUGINS_ENV_VAR)
+        if allowed is not None:
+            # a misspelt name would silently hide every extractor: show it as a broken plugin
+            known = {ep.name for ep in eps} | {ep.dist.name for ep in eps if ep.dist}
+            for n in sorted({n.strip() for n in allowed.split(",") if n.strip()} - known):
+                self._plugins[n] = PluginInfo(
+                    n, "?", "?",
+                    error=f"{PLUGINS_ENV_VAR} names {n!r}, but no installed plugin is called that."
+                          f"{did_you_mean(n, sorted(known))} Installed: {', '.join(sorted(known))}.",
+                )
+        for ep in eps:
             if ep.name in seen or not self._wanted(ep):
                 continue  # the same dist can appear twice on sys.path
             seen.add(ep.name)

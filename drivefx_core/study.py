@@ -38,6 +38,7 @@ from typing import Any, Protocol
 from drivefx_core.config import (
     PAPER_EXTRACTORS,
     Config,
+    check_device,
     check_trial_seed,
     fingerprint_settings,
     load_config,
@@ -160,6 +161,13 @@ def build_config(
     return load_config(path, sets, overrides, flags)
 
 
+def check_out_arg(out: str | os.PathLike | None, what: str = "--out") -> None:
+    """An empty ``--out ''`` would write into the current folder: refuse it."""
+    if out is not None and not str(out).strip():
+        raise ConfigError(f"{what} is empty; pass a folder path (e.g. {what} studies/demo) or leave "
+                          f"{what} out for the default folder.")
+
+
 def _positive_int(value: Any, what: str) -> int | None:
     if value is None:
         return None
@@ -272,6 +280,7 @@ def plan_study(
     progress: bool = False,
 ) -> StudyPlan:
     """Validate everything and list the trials; nothing trains. Raises ``DrivefxError``."""
+    check_out_arg(out)
     _positive_int(steps, "--steps")
     _positive_int(seeds, "--seeds")
     if extractors is not None and isinstance(extractors, str):
@@ -550,6 +559,8 @@ def compare(
         sets=sets, overrides=overrides, pretrained=pretrained,
         command=command, progress=progress,
     )
+    if isinstance(executor, LocalExecutor):  # trials run here (a Ray worker checks its own)
+        check_device(plan.config.ppo.device)
     return run_study(plan, executor, on_result)
 
 
@@ -567,6 +578,7 @@ def plan_train(
     progress: bool = False,
 ) -> TrialSpec:
     """Validate a single trial (``drivefx train``) and return its spec; nothing trains."""
+    check_out_arg(out)
     _positive_int(steps, "--steps")
     seed = check_trial_seed(0 if seed is None else seed)
     cfg = build_config(config, sets=sets, overrides=overrides,
@@ -575,6 +587,7 @@ def plan_train(
     from drivefx_core.scenarios import get_scenario
 
     cfg.env.scenario = get_scenario(cfg.env.scenario).name
+    check_device(cfg.ppo.device)  # trains here: a missing GPU is an error, not a CPU run
     cfg, notices = resolve_rollout(cfg)
     name = get_registry().get(extractor).name
     kwargs = cfg.extractor_kwargs(name)

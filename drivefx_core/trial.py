@@ -36,7 +36,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from drivefx_core.config import TRAIN_SEED_STRIDE, Config, fingerprint_settings
+from drivefx_core.config import TRAIN_SEED_STRIDE, Config, check_device, fingerprint_settings
 from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
 from drivefx_core.integrity import check_trial, move_aside, rebuilt_status, sha256_file
@@ -585,6 +585,7 @@ class _TrialRun:
         from drivefx_core.scenarios import make_env, make_vec_env
 
         spec, cfg = self.spec, self.cfg
+        check_device(cfg.ppo.device)  # on the machine that trains: no silent CPU fallback
         self.out.mkdir(parents=True, exist_ok=True)
         self.write_static_files()
         prev = self.status

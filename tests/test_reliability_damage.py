@@ -10,6 +10,7 @@ in ``damaged/``, and the study never has to be thrown away.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -18,7 +19,10 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from drivefx_core.integrity import check_trial, sha256_file
+
+def sha256_file(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
 
 SETS = [
     "ppo.n_steps=64",
@@ -84,8 +88,9 @@ def _rerun_with(finished: Path, tmp_path: Path, name: str):
     res = _compare(out)
     assert res.exit_code == 0, res.output
     assert "Traceback" not in res.output
-    for s in SEEDS:
-        assert check_trial(_trial(out, s)).done, (s, check_trial(_trial(out, s)).problems)
+    for s in SEEDS:  # every trial done again, with a readable result
+        st = json.loads((_trial(out, s) / "status.json").read_text())
+        assert st["state"] == "done" and _evaluation(_trial(out, s)), (s, st)
     return out, before, sums, res.output
 
 

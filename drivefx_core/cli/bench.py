@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 from typing import Any
 
 import click
@@ -28,6 +29,18 @@ def _mb(mem: dict[str, Any] | None) -> str:
     if "error" in mem:
         return "error"
     return f"{mem['train_peak_mb']:.0f}"
+
+
+def _check_out_file(out: str) -> None:
+    """``--out FILE``: its folder exists and is writable, and it is not a folder itself."""
+    path = Path(out).expanduser()
+    if not str(out).strip() or path.is_dir():
+        raise ConfigError(f"--out {out!r} is a folder or empty; pass a file path such as bench.json.")
+    folder = path.parent
+    if not folder.is_dir():
+        raise ConfigError(f"--out {out!r}: folder {str(folder)!r} does not exist; create it or pick another path.")
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(f"--out {out!r}: folder {str(folder)!r} is not writable; pick another path.")
 
 
 def run_bench(
@@ -70,6 +83,9 @@ def run_bench(
     for n, v in (("--repeats", repeats), ("--max-envs", max_envs), ("--ppo-envs", ppo_envs),
                  ("--ppo-rollout", ppo_rollout), ("--threads", threads)):
         _positive(n, v)
+    from drivefx_core.config import check_device
+
+    check_device(device, "--device")  # one line for 'banana' or a GPU this machine lacks
     dev = resolve_device(device)
     if threads:
         set_threads(threads)
@@ -187,6 +203,8 @@ def bench_command(names, scenario, device, precision, channels_last, compile_, f
     steps/s for 1..cores envs and end-to-end PPO steps/s.
     """
     err = Console(stderr=True)
+    if out:  # checked before measuring: a bad path must not lose the whole benchmark
+        _check_out_file(out)
     result = run_bench(
         tuple(names), scenario=scenario, device=device, precision=precision,
         channels_last=CHANNELS_LAST[channels_last], compile=compile_,
@@ -197,8 +215,14 @@ def bench_command(names, scenario, device, precision, channels_last, compile_, f
     )
     text = json.dumps(result, indent=2)
     if out:
-        with open(out, "w", encoding="utf-8") as f:
-            f.write(text + "\n")
+        from drivefx_core.provenance import atomic_write_text
+
+        try:
+            atomic_write_text(out, text + "\n")
+        except OSError as exc:  # the disk filled up meanwhile: the results still reach stdout
+            click.echo(text)
+            raise ConfigError(f"cannot write --out {out!r} ({exc.strerror or exc}); the JSON is printed "
+                              "above instead.") from None
     if as_json:
         click.echo(text)
     else:

@@ -12,11 +12,24 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.extractor import DrivefxExtractor
 from drivefx_core.introspect import count_parameters, flops_per_observation, human
 from drivefx_core.registry import get_registry
 from drivefx_core.spec import ExtractorSpec
 from drivefx_core.weights import candidate_files
+
+#: what ``describe`` accepts: drivefx observations are at most this large (scenarios/envs.py)
+MAX_STACK = 64
+MAX_SIZE = 1024
+
+
+def _check_input(stack: int, size: int) -> None:
+    """Bounded sizes: ``--size 100000`` would take all memory before failing."""
+    if not 1 <= stack <= MAX_STACK:
+        raise ConfigError(f"--stack must be an integer in [1, {MAX_STACK}] (frames per observation), got {stack}.")
+    if not 8 <= size <= MAX_SIZE:
+        raise ConfigError(f"--size must be an integer in [8, {MAX_SIZE}] pixels, got {size}.")
 
 
 def _space(stack: int, size: int) -> gym.spaces.Box:
@@ -114,10 +127,20 @@ def list_extractors_command(pattern: str, as_json: bool) -> None:
 @click.option("--pretrained", is_flag=True, help="Describe the pretrained variant (needs local weights).")
 def describe_command(name: str, stack: int, size: int, pretrained: bool) -> None:
     """Show NAME's adapter pipeline, layers, parameters and FLOPs."""
+    _check_input(stack, size)
     spec = get_registry().get(name)
-    ext = DrivefxExtractor(_space(stack, size), extractor=spec.name, pretrained=pretrained)
-    total, trainable = count_parameters(ext)
-    flops = flops_per_observation(ext, (stack, size, size))
+    try:
+        ext = DrivefxExtractor(_space(stack, size), extractor=spec.name, pretrained=pretrained)
+        total, trainable = count_parameters(ext)
+        flops = flops_per_observation(ext, (stack, size, size))
+    except DrivefxError:
+        raise
+    except Exception as exc:  # e.g. an input too small for the backbone's strides
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ConfigError(
+            f"extractor {spec.name!r} cannot take a ({stack}, {size}, {size}) input: "
+            f"{type(exc).__name__}: {first[:200]}; try another --size or --stack."
+        ) from None
     console = Console()
     console.print(f"[bold]{spec.name}[/bold]  ({spec.family}; plugin {spec.plugin}, {spec.distribution} {spec.version})")
     console.print(spec.summary)

@@ -149,6 +149,10 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
         scenario=scenario, out=out, config=config_file, sets=sets, pretrained=pretrained,
         command=sys.argv, progress=progress,
     )
+    if executor_name.strip().lower() == "local":  # trials run here (a Ray worker checks its own)
+        from drivefx_core.config import check_device
+
+        check_device(plan.config.ppo.device)
     _echo_notices(plan.notices)
     for line in plan.repairs:
         click.echo(f"Repair: {line}")

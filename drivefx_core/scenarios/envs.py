@@ -21,6 +21,7 @@ Every env here:
 from __future__ import annotations
 
 import copy
+import math
 import os
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -150,8 +151,61 @@ def _merge_config(scenario_name: str, base_keys: set[str], stack_size: Any, over
         else:
             config[key] = copy.deepcopy(value)
     config["observation"]["stack_size"] = int(stack_size)
-    config["observation"]["observation_shape"] = tuple(config["observation"]["observation_shape"])
+    shape = config["observation"]["observation_shape"]
+    if isinstance(shape, list | tuple):  # anything else: _check_values names it
+        config["observation"]["observation_shape"] = tuple(shape)
     return config
+
+
+#: highway-env action types a drivefx scenario can drive with (PPO handles Box and Discrete).
+ACTION_TYPES = ("ContinuousAction", "DiscreteAction", "DiscreteMetaAction")
+#: largest observation side in pixels: a rollout stores n_steps x stack x W x H floats
+MAX_OBSERVATION_SIDE = 1024
+_MAX_DURATION_S = 86_400.0
+_MAX_FREQUENCY_HZ = 1000.0
+
+
+def _positive_number(what: str, value: Any, upper: float, fix: str) -> None:
+    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+    if not ok or not (0 < float(value) <= upper):
+        raise ConfigError(f"{what}={value!r} is not valid: it must be a number in (0, {upper:g}]; {fix}.")
+
+
+def _check_values(scenario_name: str, config: Mapping[str, Any], action_types: tuple[str, ...]) -> None:
+    """The values highway-env would crash on (or run with, meaninglessly), as one-line errors."""
+    _positive_number("config['duration']", config.get("duration"), _MAX_DURATION_S,
+                     "pass the episode length in seconds, e.g. duration=60")
+    for key in ("policy_frequency", "simulation_frequency"):
+        if key in config:
+            _positive_number(f"config[{key!r}]", config[key], _MAX_FREQUENCY_HZ, f"pass e.g. {key}=5")
+    obs = config["observation"]
+    shape = obs.get("observation_shape")
+    if not isinstance(shape, list | tuple) or len(shape) != 2 or not all(
+        isinstance(x, int | np.integer) and not isinstance(x, bool) and 8 <= x <= MAX_OBSERVATION_SIDE
+        for x in shape
+    ):
+        raise ConfigError(
+            f"config['observation']['observation_shape']={shape!r} is not valid: it must be two "
+            f"integers [W, H] in [8, {MAX_OBSERVATION_SIDE}] pixels; pass e.g. [64, 64]."
+        )
+    if "scaling" in obs:
+        _positive_number("config['observation']['scaling']", obs["scaling"], 1000.0,
+                         "pass pixels per metre, e.g. scaling=3.0")
+    weights = obs.get("weights")
+    if weights is not None and (not isinstance(weights, list | tuple) or len(weights) != 3 or not all(
+            isinstance(w, int | float) and not isinstance(w, bool) and math.isfinite(w) for w in weights)):
+        raise ConfigError(
+            f"config['observation']['weights']={weights!r} is not valid: it must be 3 numbers (R, G, B); "
+            "pass e.g. [0.5, 0.5, 0.0]."
+        )
+    kind = config["action"].get("type")
+    if kind not in action_types:
+        others = "" if set(action_types) == set(ACTION_TYPES) else \
+            f" ({', '.join(t for t in ACTION_TYPES if t not in action_types)} does not work here)"
+        raise ConfigError(
+            f"config['action']['type']={kind!r} is not supported by scenario {scenario_name!r}; use one "
+            f"of {', '.join(action_types)}{others}."
+        )
 
 
 class DrivefxEnvMixin:
@@ -162,6 +216,8 @@ class DrivefxEnvMixin:
     REWARD: ClassVar[str] = "stock"
     #: base-env config keys this scenario replaces, with the fix to suggest.
     REPLACED_KEYS: ClassVar[Mapping[str, str]] = {}
+    #: action types the scenario's vehicles can be driven with
+    ACTION_TYPES: ClassVar[tuple[str, ...]] = ACTION_TYPES
 
     def __init__(
         self,
@@ -179,6 +235,7 @@ class DrivefxEnvMixin:
                 )
         base_keys = set(super().default_config())  # type: ignore[misc]
         full_config = _merge_config(self.SCENARIO, base_keys, stack_size, config)
+        _check_values(self.SCENARIO, full_config, self.ACTION_TYPES)
         # instance copy: AbstractEnv.update_metadata writes into the class dict otherwise
         self.metadata = {
             "render_modes": ["human", "rgb_array"],
@@ -359,6 +416,8 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
     SCENARIO = "paper"
     REWARD = "paper"
     REPLACED_KEYS = {"other_vehicles": "set config={'opponents_range': [low, high]} instead"}
+    # the racetrack ego is a plain Vehicle: DiscreteMetaAction needs lane-following controllers
+    ACTION_TYPES = ("ContinuousAction", "DiscreteAction")
 
     def _paper_weights(self) -> Mapping[str, float]:
         return {key: float(self.config[key]) for key in PAPER_REWARD}
