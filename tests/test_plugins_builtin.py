@@ -153,7 +153,8 @@ def test_sam_same_conv_gradients_match_conv2d(channels_last):
     want = torch.autograd.grad(F.conv2d(x, w, b, padding=3), (x, w, b), g)
     for a, e in zip(got, want, strict=True):
         torch.testing.assert_close(a, e)
-    assert got[0].is_contiguous(memory_format=torch.channels_last) == channels_last or not channels_last
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    assert got[0].is_contiguous(memory_format=layout)  # the input gradient keeps the input's layout
 
 
 def _reference_attend_and_pool(f, w, b):

@@ -79,9 +79,9 @@ def test_kernels_match_the_formula_with_ties_in_float64(ops, shape, channels_las
     got, want = grads(cpp(ops), f, w, b, g), grads(reference, f, w, b, g)
     for x, y in zip(got, want, strict=True):
         torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12)
-    # the layout comes back as it went in
-    assert got[0].is_contiguous(memory_format=torch.channels_last) == channels_last or not channels_last
-    assert got[1].is_contiguous(memory_format=torch.channels_last) == channels_last or not channels_last
+    # the layout comes back as it went in (output and input gradient)
+    layout = torch.channels_last if channels_last else torch.contiguous_format
+    assert got[0].is_contiguous(memory_format=layout) and got[1].is_contiguous(memory_format=layout)
 
 
 @pytest.mark.parametrize("shape", [(2, 3, 5, 6), (1, 2, 7, 7), (2, 4, 6, 4)])

@@ -70,6 +70,24 @@ def test_bf16_output_is_float32_and_trains(channels_last):
     assert rel < 0.05, float(rel)
 
 
+def test_bf16_really_runs_the_backbone_in_bf16():
+    """A hooked backbone conv computes in bfloat16 and the output differs from fp32's."""
+    base, ext = _pair(precision="bf16")
+    dtypes = []
+    ext.backbone[2].register_forward_hook(lambda mod, inp, out: dtypes.append(out.dtype))
+    x = _images()
+    out = ext(x)
+    assert dtypes == [torch.bfloat16]
+    ref = base(x)
+    assert not torch.equal(out, ref)  # rounded through bf16: not the fp32 numbers
+    assert (out - ref).abs().max() > 1e-4 * ref.abs().max()
+    # and the fp32 extractor with the same weights really is fp32
+    dtypes.clear()
+    base.backbone[2].register_forward_hook(lambda mod, inp, out: dtypes.append(out.dtype))
+    base(x)
+    assert dtypes == [torch.float32]
+
+
 def test_channels_last_computes_the_same_function():
     base, ext = _pair(channels_last=True)
     x = _images()
@@ -85,7 +103,17 @@ def test_default_is_the_plain_fp32_path():
     assert (s["precision"], s["channels_last"], s["compile"], s["source"]) == ("fp32", False, False, "explicit")
     assert s["numerics"] == "fp32"
     x = _images(2)
-    torch.testing.assert_close(ext(x), ext._features(x))
+    # every layer runs in float32 on the contiguous input: the forward agrees with a float64
+    # copy to float32 rounding (bf16 would be off by ~1e-2, see the bf16 test below)
+    seen = []
+    for m in ext.backbone.modules():
+        if isinstance(m, torch.nn.Conv2d):
+            m.register_forward_hook(lambda mod, inp, out: seen.append((inp[0], out)))
+    out = ext(x)
+    assert seen and all(i.dtype == o.dtype == torch.float32 for i, o in seen)
+    assert all(i.is_contiguous() for i, _ in seen)
+    ref = copy.deepcopy(ext).double()
+    torch.testing.assert_close(out.double(), ref(x.double()), rtol=1e-5, atol=1e-6)
 
 
 def test_speed_options_validated_up_front():
