@@ -183,11 +183,9 @@ def test_report_numbers_equal_the_trial_files(report, study):
             assert got["median"]["value"] == pytest.approx(np.median(vals))
             assert got["iqm"]["value"] == pytest.approx(scipy.stats.trim_mean(vals, 0.25))
             # the CIs are rliable's stratified bootstrap, reproducible from its seed
-            with warnings.catch_warnings():  # arch's random_state deprecation notice
-                warnings.simplefilter("ignore", FutureWarning)
-                _, ci = library.get_interval_estimates(
-                    {arm: vals.reshape(-1, 1)}, lambda x: np.array([metrics.aggregate_mean(x)]),
-                    reps=rec["statistics"]["reps"], random_state=np.random.RandomState(0))
+            ci = _rliable_intervals(library, {arm: vals.reshape(-1, 1)},
+                                    lambda x: np.array([metrics.aggregate_mean(x)]),
+                                    rec["statistics"]["reps"])
             assert got["mean"]["ci95"] == pytest.approx([ci[arm][0][0], ci[arm][1][0]])
             for stat in ("mean", "median", "iqm"):
                 lo, hi = got[stat]["ci95"]
@@ -234,12 +232,8 @@ def test_bootstrap_intervals_equal_rliables_own_functions(study):
     agg = aggregate(scores, reps=reps)
     pois = {(p.x, p.y): p for p in probability_of_improvement(scores, reps=reps)}
     x, y = (np.array([scores[a][s] for s in SEEDS]).reshape(-1, 1) for a in EXTRACTORS)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)
-        _, ci = library.get_interval_estimates({"x": x}, lambda v: np.array([metrics.aggregate_iqm(v)]),
-                                               reps=reps, random_state=np.random.RandomState(0))
-        _, pci = library.get_interval_estimates({"p": [x, y]}, metrics.probability_of_improvement,
-                                                reps=reps, random_state=np.random.RandomState(0))
+    ci = _rliable_intervals(library, {"x": x}, lambda v: np.array([metrics.aggregate_iqm(v)]), reps)
+    pci = _rliable_intervals(library, {"p": [x, y]}, metrics.probability_of_improvement, reps)
     assert agg[EXTRACTORS[0]].estimates["iqm"].ci == pytest.approx((ci["x"][0][0], ci["x"][1][0]))
     assert pois[tuple(EXTRACTORS)].ci == pytest.approx(tuple(np.ravel(pci["p"])))
     assert pois[tuple(EXTRACTORS)].value == pytest.approx(metrics.probability_of_improvement(x, y))
@@ -425,3 +419,116 @@ def test_long_episodes_keep_a_bounded_evenly_spaced_set_of_frames():
     assert ep.steps == 1500 and ep.survival_s == 300.0
     idx = frame_indices(len(ep.frames), 60)
     assert len(idx) == 60 and idx[0] == 0 and idx[-1] == len(ep.frames) - 1
+
+
+# -- mean, median and IQM on enough seeds to tell them apart ---------------------------------------
+
+# per-seed scores with a long right tail: mean, median and IQM are three different numbers
+SKEWED = {
+    "survival_s": {"nature_cnn": [1.0, 1.25, 1.5, 1.75, 2.5, 9.0, 30.0],
+                   "sam_msnet": [0.5, 4.0, 4.25, 4.5, 4.75, 6.0, 6.5]},
+    "return": {"nature_cnn": [-1.0, 0.0, 0.5, 0.75, 1.0, 2.0, 12.0],
+               "sam_msnet": [-6.0, 1.5, 1.75, 2.0, 2.25, 3.5, 3.75]},
+}
+
+
+def _rliable_intervals(library, scores, func, reps):
+    """rliable's own bootstrap, seeded as the report seeds it.
+
+    rliable draws its resamples from numpy's global generator (``np.random.choice``),
+    whatever ``random_state`` says: the report seeds that one (stats._interval_estimates).
+    """
+    np.random.seed(0)
+    with warnings.catch_warnings():  # arch's random_state deprecation notice
+        warnings.simplefilter("ignore", FutureWarning)
+        return library.get_interval_estimates(scores, func, reps=reps,
+                                              random_state=np.random.RandomState(0))[1]
+
+
+def _hand_iqm(values) -> float:
+    """The 25% trimmed mean by hand: drop int(n/4) values at each end of the sorted list."""
+    v = sorted(values)
+    cut = len(v) // 4
+    return statistics.fmean(v[cut:len(v) - cut])
+
+
+@pytest.mark.parametrize("n", [5, 7, 8])
+def test_aggregates_on_skewed_seeds_equal_rliable_and_numpy(n):
+    """aggregate() alone: >= 5 seeds, so mean, median and IQM differ and a swap is caught."""
+    from drivefx_core.report.stats import aggregate, rliable_modules
+
+    library, metrics = rliable_modules()
+    values = [0.5, 1.0, 1.25, 1.5, 2.0, 6.0, 20.0, 55.0][-n:]
+    scores = {"arm": {seed: v for seed, v in zip(range(100, 100 + n), reversed(values), strict=True)}}
+    est = aggregate(scores, reps=300)["arm"].estimates
+    x = np.array(sorted(values)).reshape(-1, 1)
+    want = {"mean": float(np.mean(values)), "median": float(np.median(values)), "iqm": _hand_iqm(values)}
+    assert len({round(v, 9) for v in want.values()}) == 3  # the data tells the statistics apart
+    assert want["iqm"] == pytest.approx(metrics.aggregate_iqm(x)) == pytest.approx(
+        scipy.stats.trim_mean(values, 0.25))
+    assert want["mean"] == pytest.approx(metrics.aggregate_mean(x))
+    for stat, value in want.items():
+        assert est[stat].value == pytest.approx(value, rel=1e-12), stat
+    # each interval is rliable's bootstrap of that very statistic (same resamples, seed 0)
+    funcs = {"mean": metrics.aggregate_mean, "median": np.median, "iqm": metrics.aggregate_iqm}
+    arr = np.array([scores["arm"][s] for s in sorted(scores["arm"])]).reshape(-1, 1)
+    for stat, fn in funcs.items():
+        ci = _rliable_intervals(library, {"arm": arr}, lambda v, fn=fn: np.array([float(fn(v))]), 300)
+        assert est[stat].ci == pytest.approx((ci["arm"][0][0], ci["arm"][1][0])), stat
+    cis = {k: est[k].ci for k in want}
+    assert len({tuple(np.round(c, 9)) for c in cis.values()}) == 3
+    # reproducible: the same scores give the same intervals, whatever numpy's global state
+    np.random.seed(12345)
+    again = aggregate(scores, reps=300)["arm"].estimates
+    assert {k: again[k].ci for k in want} == cis
+
+
+def test_report_shows_mean_median_and_iqm_of_seven_skewed_seeds(study, tmp_path):
+    """The whole report path (trial files -> report.json, report.md) with 7 seeds per arm."""
+    s = _copy_study(study, tmp_path / "seven")
+    record = json.loads((s / "study.json").read_text())
+    n = len(SKEWED["return"]["nature_cnn"])
+    trials = []
+    for arm in EXTRACTORS:
+        template = next(t for t in record["trials"] if t["label"] == arm)
+        for seed in range(n):
+            folder = s / arm / f"seed_{seed}"
+            if not folder.exists():
+                shutil.copytree(s / arm / "seed_1", folder)
+            ev = json.loads((folder / "evaluation.json").read_text())
+            for ep in ev["per_episode"]:  # every episode of the seed scores the seed's value
+                ep["episode_return"] = SKEWED["return"][arm][seed]
+                ep["survival_s"] = SKEWED["survival_s"][arm][seed]
+            (folder / "evaluation.json").write_text(json.dumps(ev))
+            trials.append({**template, "seed": seed, "folder": f"{arm}/seed_{seed}"})
+    record.update(trials=trials, seeds=list(range(n)))
+    (s / "study.json").write_text(json.dumps(record))
+
+    build_report = __import__("drivefx_core.report", fromlist=["build_report"]).build_report
+    build_report(s, media=False, reps=200, latency_reps=3)
+    rec = json.loads((s / "report" / "report.json").read_text())
+    md = (s / "report" / "report.md").read_text().splitlines()
+    for metric, title in (("return", "Evaluation return"), ("survival_s", "Survival time (s)")):
+        rows = md[next(i for i, ln in enumerate(md) if ln.endswith(title)):]
+        for arm in EXTRACTORS:
+            values = SKEWED[metric][arm]
+            want = {"mean": statistics.fmean(values), "median": statistics.median(values),
+                    "iqm": _hand_iqm(values)}
+            assert len({round(v, 9) for v in want.values()}) == 3
+            got = rec["metrics"][metric]["arms"][arm]
+            assert got["n_seeds"] == n
+            assert [got["per_seed"][str(k)] for k in range(n)] == pytest.approx(values)
+            for stat, value in want.items():
+                assert got[stat]["value"] == pytest.approx(value), (metric, arm, stat)
+            # the table's columns are mean, median, IQM in that order
+            row = next(ln for ln in rows if ln.startswith(f"| {arm} |"))
+            cells = [c.strip() for c in row.strip("|").split("|")]
+            assert cells[1] == f"{n}/{n}"
+            assert [c.split(" [")[0] for c in cells[2:5]] == [f"{want[k]:.2f}" for k in
+                                                               ("mean", "median", "iqm")]
+    # P(nature_cnn > sam_msnet) over the 7 x 7 seed pairs, ties 1/2
+    a, b = SKEWED["survival_s"]["nature_cnn"], SKEWED["survival_s"]["sam_msnet"]
+    want = statistics.fmean(1.0 if x > y else 0.5 if x == y else 0.0 for x in a for y in b)
+    poi = {(p["x"], p["y"]): p for p in rec["metrics"]["survival_s"]["probability_of_improvement"]}
+    assert poi[tuple(EXTRACTORS)]["p_x_better"] == pytest.approx(want)
+    assert not any(w.startswith("Fewer than 3 seeds") for w in rec["warnings"])

@@ -22,9 +22,9 @@ What is computed (docs/reports.md says the same):
   re-implementations of the same functions are used (rliable's call scipy, about
   1 ms per resample), after checking on the data that they give rliable's values;
   the resamples themselves are rliable's (``StratifiedBootstrap`` from arch).
-* Resamples: ``reps`` (default :data:`DEFAULT_REPS`), drawn from
-  ``numpy.random.RandomState(seed)`` (default 0): the same study gives the same
-  intervals.
+* Resamples: ``reps`` (default :data:`DEFAULT_REPS`), drawn from numpy's global
+  generator seeded with ``seed`` (default 0; rliable draws from it, whatever its
+  ``random_state``): the same study gives the same intervals.
 """
 
 from __future__ import annotations
@@ -135,14 +135,25 @@ def _clean(x: float) -> float | None:
 
 
 def _interval_estimates(library: Any, scores: Mapping[str, Any], func: Any, reps: int, seed: int):
-    """``rliable.library.get_interval_estimates`` (percentile CIs), seeded and quiet."""
-    with warnings.catch_warnings():
-        # arch >= 7 prefers generator= over rliable's random_state=; the draws are the same
-        warnings.simplefilter("ignore", FutureWarning)
-        return library.get_interval_estimates(
-            scores, func, method="percentile", reps=int(reps), confidence_interval_size=CONFIDENCE,
-            random_state=np.random.RandomState(seed),
-        )
+    """``rliable.library.get_interval_estimates`` (percentile CIs), seeded and quiet.
+
+    rliable's stratified bootstraps draw their resample indices from numpy's *global*
+    generator (``np.random.choice`` in ``update_indices``), not from ``random_state``:
+    that generator is seeded here, and restored afterwards, so the same scores give
+    the same intervals in every process.
+    """
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            # arch >= 7 prefers generator= over rliable's random_state=; the draws are the same
+            warnings.simplefilter("ignore", FutureWarning)
+            return library.get_interval_estimates(
+                scores, func, method="percentile", reps=int(reps), confidence_interval_size=CONFIDENCE,
+                random_state=np.random.RandomState(seed),
+            )
+    finally:
+        np.random.set_state(saved)
 
 
 def _iqm_fast(x: np.ndarray) -> float:
