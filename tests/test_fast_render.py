@@ -1,9 +1,8 @@
 """Fast rendering (drivefx_core.scenarios.fast_render) against stock highway-env drawing.
 
 Real envs, real pygame drawing, no mocks. Frames of fast and stock envs are
-compared step by step on the same seeds and actions; the bounds below are the
-documented ones (docs/scenarios.md, "Fast rendering"), the measured difference
-is 0 (bit-identical frames).
+compared step by step on the same seeds and actions and must be bit-identical
+(docs/scenarios.md, "Fast rendering": the measured difference is 0).
 """
 
 from __future__ import annotations
@@ -15,10 +14,6 @@ import pytest
 from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.scenarios import get_scenario, list_scenarios, make_env, make_vec_env
 
-#: Documented fidelity bounds, per frame (measured: 0 and 0).
-MAX_MEAN_ABS_DIFF = 0.1  # grey levels
-MAX_DIFFERING_FRACTION = 0.001  # of the 150 x 150 pixels
-
 NAMES = [s.name for s in list_scenarios()]
 
 
@@ -28,24 +23,19 @@ def _pair(name: str, seed: int):
     return stock, fast
 
 
-def _frame_diff(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    d = np.abs(a.astype(np.int16) - b.astype(np.int16))
-    return float(d.mean()), float((d > 0).mean())
-
-
 def _compare_episodes(name: str, seed: int, steps: int) -> dict:
-    """Run stock and fast envs side by side; return the worst frame difference seen."""
+    """Run stock and fast envs side by side; count frames and the pixels that differ."""
     from drivefx_core.scenarios import fast_render
 
     stock, fast = _pair(name, seed)
     assert type(fast.unwrapped.observation_type) is fast_render.FastGrayscaleObservation
     rng = np.random.default_rng(seed)
-    worst_mean, worst_frac, frames, episodes = 0.0, 0.0, 0, 0
+    differing, frames, episodes = 0, 0, 0
 
     def check(a, b):
-        nonlocal worst_mean, worst_frac, frames
-        mean, frac = _frame_diff(a, b)
-        worst_mean, worst_frac, frames = max(worst_mean, mean), max(worst_frac, frac), frames + 1
+        nonlocal differing, frames
+        assert a.shape == b.shape and a.dtype == b.dtype == np.uint8
+        differing, frames = differing + int(np.count_nonzero(a != b)), frames + 1
 
     (oa, ia), (ob, ib) = stock.reset(), fast.reset()
     check(oa, ob)
@@ -65,7 +55,7 @@ def _compare_episodes(name: str, seed: int, steps: int) -> dict:
             check(oa, ob)
     stock.close()
     fast.close()
-    return {"mean": worst_mean, "frac": worst_frac, "frames": frames, "episodes": episodes}
+    return {"differing_pixels": differing, "frames": frames, "episodes": episodes}
 
 
 # --------------------------------------------------------------------------- option
@@ -109,8 +99,7 @@ def test_frames_match_stock_step_by_step(name, seeds, steps):
         r = _compare_episodes(name, seed, steps)
         print(f"{name} seed {seed}: {r}")
         assert r["episodes"] >= 1 and r["frames"] > steps
-        assert r["mean"] <= MAX_MEAN_ABS_DIFF, r
-        assert r["frac"] <= MAX_DIFFERING_FRACTION, r
+        assert r["differing_pixels"] == 0, r  # bit-identical, every frame
 
 
 def _world_surface(size: tuple[int, int], scaling: float):

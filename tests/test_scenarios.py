@@ -357,12 +357,29 @@ def test_cli_lists_scenarios_as_json_and_table():
     assert table.exit_code == 0 and "drivefx/Intersection-v0" in table.output
 
 
+_IDM_CONSTANTS = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "TIME_WANTED", "DELTA")
+
+
 def test_intersection_does_not_retune_other_scenarios_traffic():
+    """highway-env's own IDMVehicle keeps its defaults after drivefx's intersection ran.
+
+    The defaults come from a fresh interpreter that imports highway-env only: in a full
+    run this process has built intersection envs long before this test, so a value read
+    here first could already be the retuned one.
+    """
+    import subprocess
+    import sys
+
     from highway_env.vehicle.behavior import IDMVehicle
 
-    before = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
+    code = ("import json; from highway_env.vehicle.behavior import IDMVehicle as V; "
+            f"print(json.dumps([getattr(V, k) for k in {list(_IDM_CONSTANTS)!r}]))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    defaults = dict(zip(_IDM_CONSTANTS, json.loads(proc.stdout.strip().splitlines()[-1]), strict=True))
     env = make_env("intersection", seed=0)
     env.reset()
-    env.step(env.action_space.sample())
+    for _ in range(3):
+        env.step(env.action_space.sample())
     env.close()
-    assert (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN) == before
+    assert {k: getattr(IDMVehicle, k) for k in _IDM_CONSTANTS} == defaults
