@@ -218,15 +218,24 @@ def test_on_lane_box_holds_every_on_lane_point():
 
 
 @pytest.mark.parametrize("name", NAMES)
-def test_episodes_are_identical_with_and_without_fast_lanes(name):
+def test_episodes_are_identical_with_and_without_fast_lanes(name, index_every_road, monkeypatch):
+    """Stock against the indexed search (forced on every road, so no env falls back to stock's)."""
+    from drivefx_core.scenarios import fast_lanes
+
+    indexed_calls = []
+    real_boxes = fast_lanes.IndexedRoadMixin._search_boxes
+    monkeypatch.setattr(fast_lanes.IndexedRoadMixin, "_search_boxes",
+                        lambda self, *a: indexed_calls.append(1) or real_boxes(self, *a))
     stock = make_env(name, seed=11, config={"fast_lanes": False})
     fast = make_env(name, seed=11, config={"fast_lanes": True})
     (oa, _), (ob, _) = stock.reset(), fast.reset()
     assert type(stock.unwrapped.road.network) is RoadNetwork
+    assert not isinstance(stock.unwrapped.road, IndexedRoadMixin)
     assert type(fast.unwrapped.road.network) is IndexedRoadNetwork
+    assert isinstance(fast.unwrapped.road, IndexedRoadMixin)
     rng = np.random.default_rng(5)
     episodes = 0
-    for _ in range(120):
+    for _ in range(120):  # 11-41 episodes per scenario with these random actions
         assert np.array_equal(oa, ob)
         lanes_a = [v.lane_index for v in stock.unwrapped.road.vehicles]
         lanes_b = [v.lane_index for v in fast.unwrapped.road.vehicles]
@@ -240,6 +249,8 @@ def test_episodes_are_identical_with_and_without_fast_lanes(name):
             (oa, _), (ob, _) = stock.reset(), fast.reset()
     stock.close()
     fast.close()
+    assert episodes >= 1  # resets were compared too
+    assert indexed_calls  # the indexed neighbour search ran, not only stock's loop
 
 
 def test_fast_lanes_is_a_validated_recorded_scenario_option():
