@@ -37,8 +37,10 @@ def test_scenario_obs_shape():
 
 
 def test_bench_extractor_measures_everything():
+    from tests.test_introspect import nature_cnn_by_hand
+
     row = bench.bench_extractor("nature_cnn", (1, 64, 64), device="cpu", repeats=1)
-    assert row["params"] > 0 and row["flops"] > 0
+    assert (row["params"], row["flops"]) == nature_cnn_by_hand(1, 64, 256)  # conv/linear formula
     assert row["latency_ms"] > 0 and row["train_obs_per_s"] > 0
     assert row["speed_label"] == "fp32"
     mem = row["memory"]
