@@ -10,7 +10,7 @@ from torch import nn
 
 from drivefx_core import ExtractorSpec, Registry, hookimpl
 from drivefx_core.errors import BrokenPluginError, DuplicateExtractorError, UnknownExtractorError
-from tests.conftest import make_plugin_dist
+from tests.conftest import REPO, make_plugin_dist
 
 BUILTINS = {
     "sam_msnet", "sam_msnet_nosam", "sam_msnet_3x3", "sam_msnet_7x7", "nature_cnn",
@@ -44,6 +44,52 @@ def test_builtins_come_through_entry_points_and_core_imports_no_plugin():
     assert BUILTINS <= set(names.split())
     assert "example_tiny_cnn" in names.split()
     assert {"sam_msnet", "classic", "torchvision", "timm", "example"} <= set(plugins.split())
+
+
+def test_core_imports_no_plugin_even_lazily():
+    """Every drivefx_core module imported (not only the start-up ones), plus the call that looks plugins up by path."""
+    code = (
+        "import importlib, pkgutil, sys, drivefx_core\n"
+        "names = [m.name for m in pkgutil.walk_packages(drivefx_core.__path__, 'drivefx_core.')]\n"
+        "for name in names: importlib.import_module(name)\n"
+        "from drivefx_core.executors.ray_executor import RayExecutor\n"
+        "shipped = RayExecutor(address='auto').job_runtime_env()['py_modules']\n"
+        "print('COUNTS', len(names), len(shipped))\n"
+        "print('PLUGINS', *sorted(m for m in sys.modules if m.split('.')[0] == 'drivefx_plugins'))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    lines = {ln.split()[0]: ln.split()[1:] for ln in proc.stdout.splitlines() if ln.strip()}
+    n_modules, n_shipped = map(int, lines["COUNTS"])
+    assert n_modules >= 40 and n_shipped == 2  # every module, and both packages shipped by path
+    assert lines["PLUGINS"] == [], f"drivefx_core imported plugin modules: {lines['PLUGINS']}"
+
+
+def test_core_source_has_no_plugin_import_anywhere():
+    """Static check: no import of drivefx_plugins in any function body, no dynamic import by name."""
+    import ast
+
+    core = REPO / "drivefx_core"
+    found = []
+    for path in sorted(core.rglob("*.py")):
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        for node in ast.walk(tree):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            elif isinstance(node, ast.Call):
+                fn = node.func
+                called = fn.attr if isinstance(fn, ast.Attribute) else getattr(fn, "id", "")
+                if called in ("import_module", "__import__"):
+                    arg = node.args[0] if node.args else None
+                    # a name computed at run time could be a plugin's: core imports only literals
+                    names = [arg.value if isinstance(arg, ast.Constant) else "<dynamic>"]
+            for name in names:
+                if name.split(".")[0] == "drivefx_plugins" or name == "<dynamic>":
+                    found.append(f"{path.relative_to(REPO)}:{node.lineno}: {name}")
+    assert not found, found
 
 
 def test_builtin_specs_record_their_distribution():

@@ -338,12 +338,14 @@ class RayExecutor:
         """
         env = {k: v for k, v in self.runtime_env.items() if k != "env_vars"}
         if self.ship_code and "py_modules" not in env:
-            import importlib
+            import importlib.util
 
             mods = []
             for name in ("drivefx_core", "drivefx_plugins"):
-                with contextlib.suppress(ImportError):
-                    mods += [str(p) for p in list(importlib.import_module(name).__path__)[:1]]
+                # located, not imported: core never imports drivefx_plugins
+                spec = importlib.util.find_spec(name)
+                if spec is not None and spec.submodule_search_locations:
+                    mods += [str(p) for p in list(spec.submodule_search_locations)[:1]]
             env["py_modules"] = mods
         return env or None
 
