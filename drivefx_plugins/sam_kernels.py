@@ -5,8 +5,8 @@ a dozen torch kernels each stream the full-size map. The four kernels in
 ``csrc/sam_block.cpp`` do the block's full-size work in four passes (two
 forward, two backward) over NCHW maps, in float32, float64, bfloat16 and
 float16. They are built with :func:`torch.utils.cpp_extension.load` (a C++
-compiler and ninja; about 11 s once on the 2-core reference machine, then
-cached under ``$TORCH_EXTENSIONS_DIR``, by default
+compiler, and ninja, which pip installs with drivefx; about 11 s once on the
+2-core reference machine, then cached under ``$TORCH_EXTENSIONS_DIR``, by default
 ``~/.cache/torch_extensions``) the first time a block runs on a CPU tensor.
 Later processes load the finished build directly (see :func:`_build`).
 
@@ -28,7 +28,9 @@ import json
 import logging
 import os
 import platform
+import shutil
 import sys
+import sysconfig
 import threading
 import warnings
 from pathlib import Path
@@ -95,6 +97,20 @@ def _build_spec() -> tuple[str, Path, list[str], str]:
     return name, Path(root) / folder, cflags, digest
 
 
+def _pip_ninja_on_path() -> None:
+    """Let torch's build find the ``ninja`` that pip installed with drivefx.
+
+    torch runs ``ninja`` from ``PATH``; an environment used without activating it
+    (its python or ``drivefx`` script called by path) has pip's ninja only in its
+    scripts folder. That folder goes to the end of ``PATH``: a system ninja still wins.
+    """
+    if shutil.which("ninja"):
+        return
+    scripts = sysconfig.get_path("scripts")
+    if scripts and shutil.which("ninja", path=scripts):
+        os.environ["PATH"] = os.pathsep.join(filter(None, [os.environ.get("PATH", ""), scripts]))
+
+
 def _cpp_extension() -> Any:
     # importing cpp_extension logs a CUDA_HOME warning on CPU-only machines: not ours to show
     ext_log = logging.getLogger("torch.utils.cpp_extension")
@@ -127,6 +143,7 @@ def _build() -> None:
         torch.ops.load_library(str(library))
         return
     build_dir.mkdir(parents=True, exist_ok=True)
+    _pip_ninja_on_path()
     _cpp_extension().load(
         name=name,
         sources=[str(SOURCE)],

@@ -24,16 +24,26 @@ from drivefx_core import ConfigError
 from drivefx_plugins import sam_kernels, sam_msnet
 from drivefx_plugins.sam_msnet import SamBlock, SamMsNet
 
-pytestmark = pytest.mark.skipif(
-    (shutil.which("c++") is None and shutil.which("g++") is None) or shutil.which("ninja") is None,
-    reason="no C++ compiler or no ninja: the kernels cannot be built here (the torch ops are used)",
-)
+#: what building the kernels needs (ninja comes with drivefx's dependencies; the compiler does not)
+TOOLCHAIN = {"C++ compiler": shutil.which("c++") or shutil.which("g++"), "ninja": shutil.which("ninja")}
+
+
+def require_toolchain() -> None:
+    """Skip where the kernels cannot be built; under ``CI`` fail instead: CI must test them."""
+    missing = [name for name, path in TOOLCHAIN.items() if path is None]
+    if missing:
+        why = f"no {' and no '.join(missing)} on PATH: the kernels cannot be built here"
+        if os.environ.get("CI"):
+            pytest.fail(f"{why}; CI must build them (install g++; ninja is a drivefx dependency)")
+        pytest.skip(f"{why} (the torch ops are used)")
+
 
 SHAPES = [(2, 8, 12, 10), (3, 4, 11, 9), (2, 16, 7, 7), (1, 3, 5, 6)]
 
 
 @pytest.fixture(scope="module")
 def ops():
+    require_toolchain()
     mp = pytest.MonkeyPatch()
     mp.setenv(sam_kernels.ENV_VAR, "cpp")
     try:
@@ -208,7 +218,10 @@ def test_a_finished_build_loads_without_the_toolchain(ops, tmp_path):
 
 
 def test_a_failed_build_falls_back_with_one_warning_or_fails_when_required(tmp_path, monkeypatch):
-    """A real compiler error (a source that does not compile), not a mocked one."""
+    """A real build failure: a source that does not compile (or no toolchain at all), not a mock.
+
+    Needs neither compiler nor ninja: without them the build fails too, the same way for drivefx.
+    """
     broken = tmp_path / "broken.cpp"
     broken.write_text('#error "drivefx test: this source does not compile"\n')
     monkeypatch.setattr(sam_kernels, "SOURCE", broken)
@@ -226,3 +239,45 @@ def test_a_failed_build_falls_back_with_one_warning_or_fails_when_required(tmp_p
     monkeypatch.setenv(sam_kernels.ENV_VAR, "cpp")
     with pytest.raises(RuntimeError, match="DRIVEFX_SAM_KERNEL=cpp but its C\\+\\+ CPU kernels did not build"):
         sam_kernels.cpu_ops()
+
+
+def test_torch_mode_never_builds_or_loads_the_kernels(tmp_path):
+    """DRIVEFX_SAM_KERNEL=torch: a whole sam_msnet trains a step and nothing is built or loaded."""
+    ext_dir = tmp_path / "torch_extensions"
+    code = (
+        "import sys, torch\n"
+        "from drivefx_plugins import sam_kernels, sam_msnet\n"
+        "net = sam_msnet.SamMsNet(1, 16, height=32, width=32, **sam_msnet.DEFAULTS)\n"
+        "net(torch.rand(2, 1, 32, 32)).square().mean().backward()\n"
+        "assert sam_kernels.cpu_ops() is None and sam_kernels._built == {}, sam_kernels._built\n"
+        "assert not hasattr(torch.ops.drivefx_sam, 'attend_pool'), 'kernels loaded'\n"
+        "print(sam_kernels.status())\n"
+    )
+    env = dict(os.environ, DRIVEFX_SAM_KERNEL="torch", TORCH_EXTENSIONS_DIR=str(ext_dir))
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "'kernel': 'torch'" in proc.stdout
+    assert not ext_dir.exists() or not any(ext_dir.rglob("*")), sorted(ext_dir.rglob("*"))
+
+
+def test_pip_installed_ninja_is_found_without_an_activated_environment(tmp_path, monkeypatch):
+    """drivefx depends on pip's ``ninja``; torch looks for it on PATH, where it may not be."""
+    import sysconfig
+
+    scripts = tmp_path / "venv-bin"
+    scripts.mkdir()
+    fake = scripts / "ninja"
+    fake.write_text("#!/bin/sh\necho 1.13.2\n")
+    fake.chmod(0o755)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    monkeypatch.setenv("PATH", str(empty))  # a shell where the environment is not activated
+    real_get_path = sysconfig.get_path
+    monkeypatch.setattr(sysconfig, "get_path",
+                        lambda name, *a, **k: str(scripts) if name == "scripts" else real_get_path(name, *a, **k))
+    sam_kernels._pip_ninja_on_path()
+    assert os.environ["PATH"].split(os.pathsep) == [str(empty), str(scripts)]
+    assert shutil.which("ninja") == str(fake)
+    assert subprocess.run(["ninja", "--version"], capture_output=True, text=True).stdout.strip() == "1.13.2"
+    sam_kernels._pip_ninja_on_path()  # found now: PATH left alone
+    assert os.environ["PATH"].split(os.pathsep) == [str(empty), str(scripts)]
