@@ -33,7 +33,19 @@ def test_trial_records_how_the_backbone_ran(tmp_path, monkeypatch):
         assert result.state == "done", result.error
         return json.loads((tmp_path / name / "status.json").read_text())["speed"].get("implementation")
 
-    want = "cpp" if sam_kernels.cpu_ops() is not None else "torch"
+    # what the blocks really run here, seen from outside: the autograd node of a block's
+    # output (the C++ kernels have their own), and the toolchain they need to build
+    import shutil
+
+    import torch
+
+    from drivefx_plugins.sam_msnet import SamBlock
+
+    out = SamBlock(1, 4, 7, use_sam=True)(torch.rand(1, 1, 8, 8))
+    node = type(out.grad_fn.next_functions[0][0]).__name__
+    want = {"_AttendAndPoolCpuBackward": "cpp", "_AttendAndPoolBackward": "torch"}[node]
+    if shutil.which("ninja") and (shutil.which("c++") or shutil.which("g++")):
+        assert want == "cpp"  # buildable here, so built and used
     assert implementation("sam_msnet") == {"sam_block": want}
     monkeypatch.setenv(sam_kernels.ENV_VAR, "torch")
     assert implementation("sam_msnet_3x3") == {"sam_block": "torch"}
