@@ -35,6 +35,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from drivefx_core.baselines import LABELS as SCRIPTED_LABELS
+from drivefx_core.baselines import UNTRAINED_FILE, paired_improvement, read_baselines
 from drivefx_core.config import (
     PAPER_EXTRACTORS,
     Config,
@@ -44,7 +46,7 @@ from drivefx_core.config import (
     resolve_rollout,
 )
 from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
-from drivefx_core.evaluation import env_options
+from drivefx_core.evaluation import Evaluation, env_options
 from drivefx_core.provenance import (
     atomic_write_json,
     atomic_write_text,
@@ -450,10 +452,23 @@ def run_study(
     with _study_lock(plan.out):
         try:
             executor.run(plan.specs, on_result)
+            _scripted_baselines(plan.out)
         finally:
             summary = summarize(plan.out)
             summary.write()
     return summary
+
+
+def _scripted_baselines(out: Path) -> None:
+    """Random-steering and lane-keeper rows (cached in baselines.json); a failure only warns."""
+    from drivefx_core.baselines import ensure_baselines
+
+    try:
+        ensure_baselines(out)
+    except Exception as exc:  # a baseline must never cost a finished study its summary
+        import warnings
+
+        warnings.warn(f"no scripted baselines for {out}: {type(exc).__name__}: {exc}", stacklevel=2)
 
 
 def compare(
@@ -575,6 +590,9 @@ class SummaryRow:
     off_road_rate: float
     train_time_s_mean: float
     per_seed: dict[int, dict[str, float]] = field(default_factory=dict)
+    kind: str = "arm"  # arm | baseline (untrained network, random steering, lane keeper)
+    #: arms: survival trained minus untrained, paired by seed (baselines.paired_improvement)
+    vs_untrained: dict[str, Any] | None = None
 
 
 @dataclass
@@ -585,8 +603,9 @@ class Summary:
     scenario: str
     steps: int
     episodes: int
-    rows: list[SummaryRow]
+    rows: list[SummaryRow]  # the arms
     missing: list[dict[str, Any]]  # trials not done: label, seed, state, error, folder
+    baselines: list[SummaryRow] = field(default_factory=list)  # drivefx_core.baselines
 
     def row(self, label: str) -> SummaryRow:
         for r in self.rows:
@@ -599,12 +618,15 @@ class Summary:
         "return_mean", "return_ci95_low", "return_ci95_high",
         "survival_s_mean", "survival_s_ci95_low", "survival_s_ci95_high",
         "crash_rate", "off_road_rate", "train_time_s_mean", "not_done",
+        "kind", "survival_vs_untrained_ratio", "survival_vs_untrained_diff_s",
+        "survival_vs_untrained_diff_ci95_low", "survival_vs_untrained_diff_ci95_high",
     )
 
     def csv_rows(self) -> list[dict[str, Any]]:
         out = []
-        for r in self.rows:
+        for r in [*self.rows, *self.baselines]:
             missing = [f"seed {m['seed']}: {m['state']}" for m in self.missing if m["label"] == r.label]
+            vs = r.vs_untrained or {}
             out.append({
                 "extractor": r.label,
                 "base_extractor": r.extractor,
@@ -621,6 +643,11 @@ class Summary:
                 "off_road_rate": _num(r.off_road_rate),
                 "train_time_s_mean": _num(r.train_time_s_mean),
                 "not_done": "; ".join(missing),
+                "kind": r.kind,
+                "survival_vs_untrained_ratio": _num(vs.get("ratio")),
+                "survival_vs_untrained_diff_s": _num(vs.get("difference")),
+                "survival_vs_untrained_diff_ci95_low": _ci(vs.get("ci95"), 0),
+                "survival_vs_untrained_diff_ci95_high": _ci(vs.get("ci95"), 1),
             })
         return out
 
@@ -632,9 +659,9 @@ class Summary:
         return buf.getvalue()
 
     def table_rows(self) -> list[list[str]]:
-        """Display cells: extractor, seeds, return, survival, crash, off-road, train time."""
+        """Display cells: extractor, seeds, return, survival, crash, off-road, train time, vs untrained."""
         out = []
-        for r in self.rows:
+        for r in [*self.rows, *self.baselines]:
             out.append([
                 r.label,
                 f"{r.seeds_done}/{r.seeds_total}",
@@ -643,11 +670,12 @@ class Summary:
                 _pct(r.crash_rate),
                 _pct(r.off_road_rate),
                 "n/a" if math.isnan(r.train_time_s_mean) else _duration(r.train_time_s_mean),
+                _fmt_vs(r.vs_untrained) if r.kind == "arm" else "baseline",
             ])
         return out
 
     HEADERS = ("extractor", "seeds done", "return (95% CI)", "survival s (95% CI)",
-               "crash rate", "off-road rate", "train time")
+               "crash rate", "off-road rate", "train time", "survival vs untrained")
 
     def to_markdown(self) -> str:
         lines = [
@@ -655,7 +683,10 @@ class Summary:
             "",
             f"Mean over seeds of each trial's evaluation ({self.episodes} episodes, deterministic "
             "actions, fixed evaluation seeds); 95% CI is a Student t-interval over seeds "
-            "(n/a with one seed).",
+            "(n/a with one seed). Baseline rows (same races): each arm's network before training "
+            "(untrained, one per seed), uniform random steering (one random stream per seed) and a "
+            "scripted lane keeper on the true state (deterministic: one run). Survival vs untrained: "
+            "ratio of mean survival, and trained minus untrained paired by seed with a 95% bootstrap CI.",
             "",
             "| " + " | ".join(self.HEADERS) + " |",
             "|" + "|".join("---" for _ in self.HEADERS) + "|",
@@ -704,6 +735,15 @@ def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int) -> str:
     return f"{m:.{nd}f} [{ci[0]:.{nd}f}, {ci[1]:.{nd}f}]"
 
 
+def _fmt_vs(vs: dict[str, Any] | None) -> str:
+    if not vs or vs.get("difference") is None:
+        return "n/a"
+    ratio = "n/a" if vs.get("ratio") is None else f"x{vs['ratio']:.1f}"
+    ci = vs.get("ci95")
+    diff = f"{vs['difference']:+.1f} s" + (f" [{ci[0]:+.1f}, {ci[1]:+.1f}]" if ci else "")
+    return f"{ratio} ({diff})"
+
+
 def _pct(x: float) -> str:
     return "n/a" if math.isnan(x) else f"{100 * x:.0f}%"
 
@@ -723,6 +763,7 @@ def summarize(out: str | os.PathLike) -> Summary:
     if study is None:
         raise ConfigError(f"{str(out)!r} is not a study folder (no readable study.json).")
     rows: list[SummaryRow] = []
+    baselines: list[SummaryRow] = []
     missing: list[dict[str, Any]] = []
     for arm in study.get("arms", []):
         label = arm["label"]
@@ -736,23 +777,50 @@ def summarize(out: str | os.PathLike) -> Summary:
             else:
                 missing.append({"label": label, "seed": t["seed"], "state": res.state,
                                 "error": res.error, "folder": t["folder"]})
-        vals = list(per_seed.values())
-        r_mean, r_ci = mean_ci([v["mean_return"] for v in vals])
-        s_mean, s_ci = mean_ci([v["mean_survival_s"] for v in vals])
-        rows.append(SummaryRow(
-            label=label, extractor=arm["extractor"], pretrained=bool(arm.get("pretrained")),
-            seeds_done=len(vals), seeds_total=len(trials),
-            return_mean=r_mean, return_ci=r_ci, survival_s_mean=s_mean, survival_s_ci=s_ci,
-            crash_rate=mean_ci([v["crash_rate"] for v in vals])[0],
-            off_road_rate=mean_ci([v["off_road_rate"] for v in vals])[0],
-            train_time_s_mean=mean_ci([v["train_seconds"] for v in vals])[0],
-            per_seed=per_seed,
-        ))
+        row = _summary_row(label, arm["extractor"], bool(arm.get("pretrained")), per_seed, len(trials))
+        untrained = _untrained_per_seed(out, trials)
+        if untrained:
+            row.vs_untrained = paired_improvement(
+                {s: v["mean_survival_s"] for s, v in per_seed.items()},
+                {s: v["mean_survival_s"] for s, v in untrained.items()})
+            baselines.append(_summary_row(f"untrained {label}", arm["extractor"], row.pretrained,
+                                          untrained, len(trials), kind="baseline"))
+        rows.append(row)
+    for name, runs in read_baselines(out).items():
+        if name in SCRIPTED_LABELS:
+            per = {s: Evaluation.from_dict(ev).aggregates() for s, ev in runs.items() if "per_episode" in ev}
+            baselines.append(_summary_row(SCRIPTED_LABELS[name], name, False, per, len(runs), kind="baseline"))
     cfg = study.get("config", {})
     return Summary(
         out=str(out), scenario=study.get("scenario", "?"), steps=int(study.get("steps", 0)),
         episodes=int(cfg.get("eval", {}).get("episodes", 0)), rows=rows, missing=missing,
+        baselines=baselines,
     )
+
+
+def _summary_row(label: str, extractor: str, pretrained: bool, per_seed: dict[int, dict[str, float]],
+                 total: int, kind: str = "arm") -> SummaryRow:
+    vals = list(per_seed.values())
+    r_mean, r_ci = mean_ci([v["mean_return"] for v in vals])
+    s_mean, s_ci = mean_ci([v["mean_survival_s"] for v in vals])
+    return SummaryRow(
+        label=label, extractor=extractor, pretrained=pretrained, seeds_done=len(vals), seeds_total=total,
+        return_mean=r_mean, return_ci=r_ci, survival_s_mean=s_mean, survival_s_ci=s_ci,
+        crash_rate=mean_ci([v["crash_rate"] for v in vals])[0],
+        off_road_rate=mean_ci([v["off_road_rate"] for v in vals])[0],
+        train_time_s_mean=mean_ci([v["train_seconds"] for v in vals if "train_seconds" in v])[0],
+        per_seed=per_seed, kind=kind,
+    )
+
+
+def _untrained_per_seed(out: Path, trials: Sequence[Mapping[str, Any]]) -> dict[int, dict[str, float]]:
+    """Seed -> aggregates of each trial's step-0 evaluation (evaluation_untrained.json)."""
+    per: dict[int, dict[str, float]] = {}
+    for t in trials:
+        ev = read_json(out / t["folder"] / UNTRAINED_FILE)
+        if isinstance(ev, dict) and ev.get("per_episode"):
+            per[int(t["seed"])] = Evaluation.from_dict(ev).aggregates()
+    return per
 
 
 # -- evaluate a saved run ----------------------------------------------------

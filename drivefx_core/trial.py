@@ -9,10 +9,11 @@ process or on another machine and get the same folder::
     <trial>/command.txt      the command line of every attempt, one per line
     <trial>/status.json      state running|done|failed, error, timings, attempts
     <trial>/progress.csv     SB3 logger (CSV); TensorBoard events next to it
-    <trial>/eval_curve.csv   periodic evaluation: return and survival vs steps
+    <trial>/eval_curve.csv   evaluation vs steps: untrained (step 0), periodic, final
     <trial>/checkpoints/     step_<N>.zip (+ .json meta), written atomically
     <trial>/model.zip        the final model
     <trial>/evaluation.json  final evaluation (evaluation.Evaluation.to_dict())
+    <trial>/evaluation_untrained.json  the same races with the step-0 network (drivefx_core.baselines)
     <trial>/error.txt        traceback of the last failure, if any
 
 Resume: a trial whose ``status.json`` says ``done`` and that has
@@ -62,6 +63,9 @@ PROGRESS_FILE = "progress.csv"
 PROGRESS_BEFORE_FILE = "progress.resumed.csv"
 ERROR_FILE = "error.txt"
 CHECKPOINT_DIR = "checkpoints"
+UNTRAINED_FILE = "evaluation_untrained.json"
+# eval_curve.csv rows a resume keeps (up to the checkpoint); "final" is written again
+CURVE_KEPT = ("untrained", "periodic")
 _CKPT_RE = re.compile(r"^step_(\d+)\.zip$")
 
 
@@ -426,6 +430,16 @@ class _TrialRun:
             prev = (self.out / COMMAND_FILE).read_text(encoding="utf-8")
         atomic_write_text(self.out / COMMAND_FILE, prev + f"{now_iso()}  {line}\n")
 
+    def evaluate_untrained(self, model: Any, eval_env: Any) -> None:
+        """Evaluate the network before learning: evaluation_untrained.json and the curve's step 0."""
+        from drivefx_core.baselines import evaluate_untrained
+
+        t0 = time.perf_counter()
+        self.write_status(phase="evaluating untrained")
+        record = evaluate_untrained(model, self.out, self.spec.config, eval_env)
+        self.add_curve_row(0, Evaluation.from_dict(record), "untrained", 0.0)
+        self.write_status(untrained_eval_seconds=round(time.perf_counter() - t0, 3))
+
     # -- logs on resume
     def prepare_logs(self, resumed_from: int | None) -> None:
         progress, before = self.out / PROGRESS_FILE, self.out / PROGRESS_BEFORE_FILE
@@ -445,7 +459,7 @@ class _TrialRun:
             _write_csv(before, fields, rows)
         with contextlib.suppress(OSError):
             progress.unlink()
-        self.curve = [r for r in curve if r.get("kind") == "periodic" and _step_of(r, "timesteps") <= resumed_from]
+        self.curve = [r for r in curve if r.get("kind") in CURVE_KEPT and _step_of(r, "timesteps") <= resumed_from]
         if curve_fields:
             _write_csv(self.out / EVAL_CURVE_FILE, self.CURVE_FIELDS, self.curve)
 
@@ -536,12 +550,14 @@ class _TrialRun:
                 with loading_saved_model():
                     model = PPO.load(self.out / MODEL_FILE, device=cfg.ppo.device)
                 self.curve = _read_csv(self.out / EVAL_CURVE_FILE)[1]
-                self.curve = [r for r in self.curve if r.get("kind") == "periodic"]
+                self.curve = [r for r in self.curve if r.get("kind") in CURVE_KEPT]
                 train_seconds = float(self.status.get("train_seconds") or 0.0)
             else:
                 vec_env = make_vec_env(self.scenario, cfg.train.n_envs, seed=train_env_seed(spec.seed), **opts)
                 model, resumed_from, before = self.build_or_load(vec_env)
                 self.prepare_logs(resumed_from)
+                if resumed_from is None:  # the step-0 network: the untrained baseline of this seed
+                    self.evaluate_untrained(model, eval_env)
                 Clock, AtomicCheckpoint, PeriodicEval = _callbacks()
                 self.clock = clock = Clock(before)
                 # what the speed options resolved to ("auto" is measured here, once):
