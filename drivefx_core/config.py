@@ -120,6 +120,7 @@ class StudyConfig:
     seeds: int = 3
     first_seed: int = 0
     pretrained: bool = False
+    jobs: int = 1  # trials at once on this machine, each in its own process; 0 = cores // n_envs
 
 
 SECTIONS: dict[str, type] = {
@@ -407,6 +408,7 @@ _CONVERTERS: dict[str, dict[str, Any]] = {
         "seeds": _as_int,
         "first_seed": _as_int,
         "pretrained": _as_bool,
+        "jobs": _as_int,
     },
 }
 
@@ -452,6 +454,7 @@ def _check_ranges(c: Config) -> None:
         "study.first_seed + study.seeds - 1", f"in [0, {MAX_TRIAL_SEED}]", s.first_seed,
     )
     _check(bool(s.extractors), "study.extractors", "a non-empty list", s.extractors)
+    _check(s.jobs >= 0, "study.jobs (--jobs)", ">= 0 (0 = auto: cores // train.n_envs)", s.jobs)
     if c.env.stack_size is not None:
         _check(c.env.stack_size >= 1, "env.stack_size", ">= 1 or null", c.env.stack_size)
     _check(c.extractor.features_dim >= 1, "extractor.features_dim", ">= 1", c.extractor.features_dim)

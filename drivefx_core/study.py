@@ -268,6 +268,7 @@ def plan_study(
     pretrained: bool | None = None,
     command: Sequence[str] | None = None,
     progress: bool = False,
+    jobs: int | None = None,
 ) -> StudyPlan:
     """Validate everything and list the trials; nothing trains. Raises ``DrivefxError``."""
     _positive_int(steps, "--steps")
@@ -280,6 +281,7 @@ def plan_study(
         "env.scenario": scenario,
         "study.extractors": list(extractors) if extractors else None,
         "study.pretrained": pretrained,
+        "study.jobs": jobs,
     }
     cfg = build_config(config, sets=sets, overrides=overrides, flags=flags)
     from drivefx_core.scenarios import get_scenario
@@ -433,12 +435,21 @@ def _study_lock(out: Path):
                 path.unlink()
 
 
-def _executor(executor: Executor | str | None, progress: bool = False) -> Executor:
+def _executor(executor: Executor | str | None, progress: bool = False, jobs: int = 1,
+              n_envs: int = 1) -> Executor:
+    """The executor to use; the local one runs ``study.jobs`` trials at once (0 = auto)."""
     if isinstance(executor, str):
         from drivefx_core.executors import make_executor
 
-        return make_executor(executor, progress=progress)
-    return executor or LocalExecutor()
+        executor = make_executor(executor, progress=progress)
+    executor = executor or LocalExecutor()
+    if type(executor) is LocalExecutor and jobs != 1:
+        from drivefx_core.executors.pool import LocalPoolExecutor, resolve_jobs
+
+        n = resolve_jobs("auto" if jobs == 0 else jobs, n_envs)
+        if n > 1:
+            return LocalPoolExecutor(n)
+    return executor
 
 
 def run_study(
@@ -446,8 +457,12 @@ def run_study(
     executor: Executor | str | None = None,
     on_result: Callable[[TrialResult], None] | None = None,
 ) -> Summary:
-    """Run the plan's unfinished trials with ``executor`` and write the summary files."""
-    executor = _executor(executor)
+    """Run the plan's unfinished trials with ``executor`` and write the summary files.
+
+    The local executor (the default) runs ``study.jobs`` trials at once, each in its own
+    process (:class:`drivefx_core.executors.pool.LocalPoolExecutor`).
+    """
+    executor = _executor(executor, jobs=plan.config.study.jobs, n_envs=plan.config.train.n_envs)
     write_study_record(plan)
     with _study_lock(plan.out):
         try:
@@ -486,6 +501,7 @@ def compare(
     progress: bool = False,
     on_result: Callable[[TrialResult], None] | None = None,
     command: Sequence[str] | None = None,
+    jobs: int | None = None,
 ) -> Summary:
     """Train and evaluate every (extractor, seed) and summarise them; resumable.
 
@@ -500,12 +516,13 @@ def compare(
     :param pretrained: pretrained variants where weights exist (the paper's Fig. 7).
     :param executor: an :class:`Executor`, or ``"local"`` (default) / ``"ray"``
         (:mod:`drivefx_core.executors`; docs/scaling.md).
+    :param jobs: local executor: trials at once, each in its own process (``study.jobs``; 0 = auto).
     """
     executor = _executor(executor, progress)  # before planning: a missing Ray fails fast
     plan = plan_study(
         extractors, steps=steps, seeds=seeds, scenario=scenario, out=out, config=config,
         sets=sets, overrides=overrides, pretrained=pretrained,
-        command=command, progress=progress,
+        command=command, progress=progress, jobs=jobs,
     )
     return run_study(plan, executor, on_result)
 

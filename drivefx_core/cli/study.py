@@ -119,6 +119,9 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 @click.option("--executor", "executor_name", default="local", metavar="local|ray",
               help="Where trials run: local (one after another, here) or ray (one Ray task per "
                    "trial; pip install 'drivefx[ray]'; docs/scaling.md).")
+@click.option("--jobs", metavar="N|auto",
+              help="Local executor: trials at once, each in its own process with its share of the "
+                   "cores (study.jobs, default 1; auto = cores // train.n_envs; docs/performance.md).")
 @click.option("--address", metavar="ADDR",
               help="Ray cluster to join (auto, HOST:6379, ray://HOST:10001); default: a local one.")
 @click.option("--cpus-per-trial", metavar="N", help="Ray: CPUs per trial (default train.n_envs).")
@@ -128,7 +131,7 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
               callback=lambda ctx, _param, value: ctx.meta.__setitem__("drivefx.report", value),
               help="Write STUDY/report/ (drivefx report) at the end; a failed report only warns.")
 def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_file, sets, progress,
-                    executor_name, address, cpus_per_trial, gpus_per_trial):
+                    executor_name, jobs, address, cpus_per_trial, gpus_per_trial):
     """Train and evaluate every EXTRACTOR x seed, then summarise (default: the paper's four).
 
     Rerunning the same command skips finished trials and resumes the others.
@@ -138,10 +141,15 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
 
     executor = make_executor(executor_name, address=address, cpus_per_trial=cpus_per_trial,
                              gpus_per_trial=gpus_per_trial, progress=progress)
+    if jobs is not None and str(executor_name).strip().lower() != "local":
+        raise ConfigError("--jobs is for the local executor; with --executor ray, Ray runs as many "
+                          "trials at once as --cpus-per-trial lets fit.")
+    jobs = None if jobs is None else (0 if str(jobs).strip().lower() == "auto" else
+                                      positive_int(jobs, "--jobs"))
     plan = plan_study(
         list(extractors) or None, steps=positive_int(steps, "--steps"), seeds=positive_int(seeds, "--seeds"),
         scenario=scenario, out=out, config=config_file, sets=sets, pretrained=pretrained,
-        command=sys.argv, progress=progress,
+        command=sys.argv, progress=progress, jobs=jobs,
     )
     _echo_notices(plan.notices)
     n, todo = len(plan.specs), len(plan.pending)

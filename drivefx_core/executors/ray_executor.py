@@ -70,13 +70,16 @@ def worker_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
 
     ``DRIVEFX_*`` (``DRIVEFX_PLUGINS``, ``DRIVEFX_WEIGHTS_DIR``...), ``PYTHONPATH`` and the
     model caches as the driver has them; ``SDL_VIDEODRIVER`` as the driver has it except
-    unset or ``dummy`` (all-black frames) which become ``offscreen``; no progress bars.
+    unset or ``dummy`` (all-black frames) which become ``offscreen``; no progress bars;
+    OpenMP threads that sleep instead of spinning (``OMP_WAIT_POLICY=PASSIVE``, unless set).
     """
     env = {k: v for k, v in os.environ.items() if k.startswith(FORWARDED_ENV_PREFIXES)}
     env.update({k: os.environ[k] for k in FORWARDED_ENV_VARS if k in os.environ})
     sdl = os.environ.get("SDL_VIDEODRIVER")
     env["SDL_VIDEODRIVER"] = "offscreen" if sdl in (None, "", "dummy") else sdl
     env["DRIVEFX_NO_PROGRESS"] = "1"
+    for key, value in (("OMP_WAIT_POLICY", "PASSIVE"), ("GOMP_SPINCOUNT", "0")):  # see executors.pool
+        env[key] = os.environ.get(key, value)
     env.update(extra or {})
     return env
 
