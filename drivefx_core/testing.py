@@ -8,12 +8,18 @@ Use it in a plugin's own tests::
         check_extractor("my_extractor")
 
 Each check raises ``AssertionError`` with a message that names the extractor,
-the check and what went wrong.
+the check and what went wrong. :func:`run_contract` runs every check and
+returns one :class:`CheckResult` each (pass/fail, time, message) instead of
+stopping at the first failure: ``drivefx check`` and the pytest plugin
+(``pytest --drivefx-contract``, see :mod:`drivefx_pytest`) use it.
 """
 
 from __future__ import annotations
 
 import tempfile
+import time
+import traceback
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +35,35 @@ from drivefx_core.registry import get_registry
 from drivefx_core.spec import ExtractorSpec
 
 CONTRACT_SHAPES: tuple[tuple[int, int, int], ...] = ((1, 150, 150), (4, 150, 150))
+PPO_CHECK = "ppo learn + save/load"
+
+
+def forward_check(shape: tuple[int, int, int]) -> str:
+    """The name of the forward/backward/batch check on ``shape``."""
+    return f"forward/backward/batch {shape}"
+
+
+def contract_checks(ppo: bool = True) -> list[str]:
+    """The names of the contract's checks, in the order they run."""
+    return [forward_check(s) for s in CONTRACT_SHAPES] + ([PPO_CHECK] if ppo else [])
+
+
+@dataclass
+class CheckResult:
+    """One check of :func:`run_contract` on one extractor."""
+
+    extractor: str
+    check: str
+    passed: bool
+    seconds: float
+    #: the one-line failure (``extractor 'x' fails 'gradients (1, 150, 150)': ...``), or ""
+    message: str = ""
+    #: ``file:line in function`` where an exception other than the kit's own was raised
+    raised_at: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"check": self.check, "passed": self.passed, "seconds": round(self.seconds, 3),
+                "message": self.message, "raised_at": self.raised_at}
 
 
 @dataclass
@@ -95,6 +130,72 @@ def _check_ppo(name: str, features_dim: int, kwargs: dict[str, Any], workdir: Pa
         raise _fail(name, "save/load round trip", f"deterministic actions differ: {a1.ravel()} vs {a2.ravel()}")
 
 
+def _checks(
+    name: str, features_dim: int, ppo: bool, kwargs: dict[str, Any]
+) -> list[tuple[str, Callable[[], None]]]:
+    checks: list[tuple[str, Callable[[], None]]] = [
+        (forward_check(shape), lambda shape=shape: _check_forward(name, shape, features_dim, kwargs))
+        for shape in CONTRACT_SHAPES
+    ]
+    if ppo:
+        def run_ppo() -> None:
+            with tempfile.TemporaryDirectory() as tmp:
+                _check_ppo(name, features_dim, kwargs, Path(tmp))
+
+        checks.append((PPO_CHECK, run_ppo))
+    return checks
+
+
+def _where(exc: BaseException) -> str:
+    frames = traceback.extract_tb(exc.__traceback__)
+    if not frames:
+        return ""
+    last = frames[-1]
+    return f"{last.filename}:{last.lineno} in {last.name}"
+
+
+def iter_contract(
+    name_or_spec: str | ExtractorSpec,
+    *,
+    features_dim: int = 64,
+    ppo: bool = True,
+    **extractor_kwargs: Any,
+) -> Iterator[CheckResult]:
+    """Run the contract's checks on one extractor, yielding a :class:`CheckResult` per check.
+
+    A failing check does not stop the next (they are independent). An
+    exception other than the kit's ``AssertionError`` (a bug in the plugin's
+    factory, say) fails its check with ``TypeName: message`` and where it was
+    raised. Unknown, duplicate and broken names raise the registry's
+    :class:`~drivefx_core.errors.DrivefxError` before any check runs.
+    """
+    name = name_or_spec.name if isinstance(name_or_spec, ExtractorSpec) else name_or_spec
+    get_registry().get(name)  # unknown names fail here, with suggestions
+    for check, run in _checks(name, features_dim, ppo, extractor_kwargs):
+        start = time.perf_counter()
+        try:
+            run()
+        except AssertionError as exc:
+            yield CheckResult(name, check, False, time.perf_counter() - start, str(exc))
+        except Exception as exc:  # the plugin's code raised: report it as this check's failure
+            why = f"{type(exc).__name__}: {exc}"
+            yield CheckResult(name, check, False, time.perf_counter() - start,
+                              str(_fail(name, check, why)), _where(exc))
+        else:
+            yield CheckResult(name, check, True, time.perf_counter() - start)
+
+
+def run_contract(
+    name_or_spec: str | ExtractorSpec,
+    *,
+    features_dim: int = 64,
+    ppo: bool = True,
+    **extractor_kwargs: Any,
+) -> list[CheckResult]:
+    """Every check of :func:`iter_contract`, as a list."""
+    return list(iter_contract(name_or_spec, features_dim=features_dim, ppo=ppo, **extractor_kwargs))
+
+
 def check_extractor(
     name_or_spec: str | ExtractorSpec,
     *,
@@ -108,15 +209,13 @@ def check_extractor(
     ``(B, features_dim)`` and finite; gradients reach every trainable parameter;
     batch-1 and batch-N forwards agree in eval mode; a short PPO learn on a fake
     image env runs; a save/load round trip gives identical deterministic actions.
+    Raises ``AssertionError`` at the first failing check, with its message;
+    exceptions the plugin's own code raises propagate unchanged.
     """
     name = name_or_spec.name if isinstance(name_or_spec, ExtractorSpec) else name_or_spec
     get_registry().get(name)  # unknown names fail here, with suggestions
     report = ContractReport(name)
-    for shape in CONTRACT_SHAPES:
-        _check_forward(name, shape, features_dim, extractor_kwargs)
-        report.passed.append(f"forward/backward/batch {shape}")
-    if ppo:
-        with tempfile.TemporaryDirectory() as tmp:
-            _check_ppo(name, features_dim, extractor_kwargs, Path(tmp))
-        report.passed.append("ppo learn + save/load")
+    for check, run in _checks(name, features_dim, ppo, extractor_kwargs):
+        run()
+        report.passed.append(check)
     return report

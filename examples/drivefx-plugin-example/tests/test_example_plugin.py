@@ -1,4 +1,9 @@
-"""The example plugin's own tests: drivefx's contract kit does the work."""
+"""The example plugin's own tests.
+
+The contract itself needs no test here: drivefx's pytest plugin adds
+``drivefx-contract[example_tiny_cnn]`` because pyproject.toml sets
+``drivefx_contract = "auto"`` (or run ``pytest --drivefx-contract``).
+"""
 
 import importlib.metadata as md
 
@@ -13,8 +18,9 @@ def test_registered_through_entry_point():
     assert spec.plugin == "example"
 
 
-def test_contract():
-    check_extractor("example_tiny_cnn")
+def test_each_extractor_fits_a_small_features_dim(drivefx_extractor_name):
+    # drivefx_extractor_name runs this once per extractor this distribution registers
+    check_extractor(drivefx_extractor_name, features_dim=16, ppo=False)
 
 
 def test_width_option_changes_the_network():
