@@ -12,6 +12,7 @@ import click
 
 from drivefx_core import __version__
 from drivefx_core.cli.bench import bench_command
+from drivefx_core.cli.check import check_command
 from drivefx_core.cli.extractors import describe_command, list_extractors_command, plugins_command
 from drivefx_core.cli.report import report_command
 from drivefx_core.cli.scenarios import scenarios_command
@@ -41,7 +42,7 @@ def cli() -> None:
 
 for _command in (
     list_extractors_command, describe_command, plugins_command, scenarios_command,
-    train_command, compare_command, evaluate_command, report_command, bench_command,
+    train_command, compare_command, evaluate_command, report_command, bench_command, check_command,
 ):
     cli.add_command(_command)
 
