@@ -127,6 +127,9 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 @click.option("--report/--no-report", default=True, expose_value=False,
               callback=lambda ctx, _param, value: ctx.meta.__setitem__("drivefx.report", value),
               help="Write STUDY/report/ (drivefx report) at the end; a failed report only warns.")
+@click.option("--robustness", is_flag=True, default=False, expose_value=False,
+              callback=lambda ctx, _param, value: ctx.meta.__setitem__("drivefx.robustness", value),
+              help="Then run drivefx robustness on the study (every arm x condition; docs/robustness.md).")
 def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_file, sets, progress,
                     executor_name, address, cpus_per_trial, gpus_per_trial):
     """Train and evaluate every EXTRACTOR x seed, then summarise (default: the paper's four).
@@ -154,6 +157,10 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
     console = _console()
     console.print(summary.rich_table())
     click.echo(f"Summary: {plan.out}/summary.csv, {plan.out}/summary.md")
+    if click.get_current_context().meta.get("drivefx.robustness"):  # --robustness: before the report
+        from drivefx_core.cli.robustness import robustness_after_compare
+
+        robustness_after_compare(plan.out)
     if click.get_current_context().meta.get("drivefx.report", True):  # --no-report skips it
         try:  # never fails the compare: report_after_compare prints a warning instead
             from drivefx_core.report import report_after_compare
@@ -173,14 +180,25 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
 @click.argument("run")
 @click.option("--episodes", metavar="N", help="Episodes (default: the trial's eval.episodes).")
 @click.option("--out", metavar="FILE", help="Write the evaluation JSON here.")
-def evaluate_command(run, episodes, out):
+@click.option("--scenario", metavar="NAME", help="Evaluate on another scenario with the same action space "
+              "(docs/robustness.md).")
+@click.option("--perturb", multiple=True, metavar="KIND=LEVEL",
+              help="Perturb the evaluation, e.g. noise=2 (repeatable; levels 0-3; docs/robustness.md).")
+def evaluate_command(run, episodes, out, scenario, perturb):
     """Evaluate the model.zip of trial folder RUN on its fixed evaluation seeds."""
     from rich.table import Table
 
     from drivefx_core.study import evaluate_run
 
-    ev = evaluate_run(run, episodes=positive_int(episodes, "--episodes"), out=out)
-    table = Table(title=f"{run}: {ev.n_episodes} episodes of {ev.scenario} (deterministic)")
+    condition = ""
+    if scenario or perturb:  # drivefx_core.robustness checks everything before an episode runs
+        from drivefx_core.robustness import evaluate_run_under
+
+        ev, cond = evaluate_run_under(run, scenario, perturb, positive_int(episodes, "--episodes"), out)
+        condition = f", {cond.id}"
+    else:
+        ev = evaluate_run(run, episodes=positive_int(episodes, "--episodes"), out=out)
+    table = Table(title=f"{run}: {ev.n_episodes} episodes of {ev.scenario}{condition} (deterministic)")
     for h in ("seed", "steps", "survival s", "return", "end"):
         table.add_column(h, justify="right")
     for e in ev.episodes:

@@ -234,6 +234,11 @@ def build_report(
         files += media_files
         figures.update(media_figs)
 
+    from drivefx_core.report.robustness import robustness_record
+
+    robustness, rob_files = robustness_record(data.path, out_p)  # None without drivefx robustness
+    files += rob_files
+
     ev = data.eval_settings
     record: dict[str, Any] = {
         "format": REPORT_FORMAT,
@@ -267,6 +272,7 @@ def build_report(
         "figures": figures,
         "media": media_rec if media else "skipped (--no-media)",
         "warnings": warnings,
+        **({"robustness": robustness} if robustness else {}),
         "notices": list(data.record.get("notices", [])),
         "commands": data.record.get("commands", []),
     }

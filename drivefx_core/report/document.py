@@ -158,6 +158,11 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
     else:
         b.append(("p", f"Attention maps and animations: {media}."))
 
+    if rec.get("robustness"):  # drivefx robustness STUDY
+        from drivefx_core.report.robustness import blocks as robustness_blocks
+
+        b += robustness_blocks(rec["robustness"])
+
     # -- trials
     b.append(("h2", "Trials"))
     rows = []

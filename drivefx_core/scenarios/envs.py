@@ -76,6 +76,8 @@ DRIVEFX_CONFIG_KEYS = frozenset(
         "terminate_off_road",
         "off_road_reward",
         "opponents_range",
+        "opponent_speed_range",
+        "ego_speed",
         FAST_RENDER_KEY,
         FAST_LANES_KEY,
     }
@@ -384,7 +386,10 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
         Stock racetrack places 1 front vehicle plus ``integers(other_vehicles)``
         more and silently drops any within 20 m of another, so the count is not
         uniform. Here the count is drawn first (uniform, env RNG) and positions
-        are re-drawn until every opponent fits.
+        are re-drawn until every opponent fits. Opponents start at a uniform speed in
+        ``opponent_speed_range`` (default [6, 9] m/s, which IDM keeps as target, capped by
+        the track's 10 m/s limit); the ego at ``ego_speed`` (default: the lane's 10 m/s).
+        Both keys are unset in the scenario: drivefx's robustness perturbations set them.
         """
         rng = self.np_random
         low, high = (int(v) for v in self.config["opponents_range"])
@@ -394,11 +399,17 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
                 f"[low, high] with 0 <= low <= high; pass e.g. [1, 5]."
             )
         target = int(rng.integers(low, high + 1))
+        v_low, v_high = (float(v) for v in self.config.get("opponent_speed_range", (6.0, 9.0)))
+        if not 0 <= v_low <= v_high:
+            raise ConfigError(
+                f"opponent_speed_range={self.config['opponent_speed_range']!r} is not valid: it must "
+                f"be [low, high] m/s with 0 <= low <= high; pass e.g. [6, 9]."
+            )
 
         self.controlled_vehicles = []
         lane_index = ("a", "b", int(rng.integers(2)))
         ego = self.action_type.vehicle_class.make_on_lane(
-            self.road, lane_index, speed=None, longitudinal=rng.uniform(20, 50)
+            self.road, lane_index, speed=self.config.get("ego_speed"), longitudinal=rng.uniform(20, 50)
         )
         self.controlled_vehicles.append(ego)
         self.road.vehicles.append(ego)
@@ -411,7 +422,7 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
             longitudinal=rng.uniform(
                 low=0.0, high=self.road.network.get_lane(("b", "c", 0)).length
             ),
-            speed=6.0 + rng.uniform(high=3.0),
+            speed=v_low + rng.uniform(high=v_high - v_low),
         )
         self.road.vehicles.append(front)
         placed, attempts = 1, 0
@@ -424,7 +435,7 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
                 longitudinal=rng.uniform(
                     low=0.0, high=self.road.network.get_lane(rand_lane_index).length
                 ),
-                speed=6.0 + rng.uniform(high=3.0),
+                speed=v_low + rng.uniform(high=v_high - v_low),
             )
             if all(np.linalg.norm(vehicle.position - v.position) >= 20 for v in self.road.vehicles):
                 self.road.vehicles.append(vehicle)
