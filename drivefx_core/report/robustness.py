@@ -1,6 +1,6 @@
 """The report's Robustness section, from ``STUDY/robustness/matrix.json`` (``drivefx robustness``).
 
-Figures: a heatmap of arms x conditions (IQM survival time, and its drop from
+Figures: a heatmap of conditions x arms (IQM survival time, and its change from
 in-distribution printed in each cell) and, per perturbation, the IQM survival
 time against the level (level 0 = in-distribution) with 95% CIs, one line per arm.
 The section is absent when the study has no matrix.
@@ -26,36 +26,34 @@ def _rows(matrix: Mapping[str, Any], metric: str) -> dict[tuple[str, str], dict[
 
 
 def heatmap_figure(matrix: Mapping[str, Any], metric: str = METRIC):
-    """Arms (rows) x conditions (columns): colour = IQM, text = IQM and drop."""
+    """Conditions (rows) x arms (columns): colour = IQM, text = IQM and the change from in-distribution."""
     from matplotlib.figure import Figure
 
     rows = _rows(matrix, metric)
     arms = list(matrix["arms"])
     conds = [c["id"] for c in matrix["conditions"]]
-    values = np.array([[_f((rows.get((a, c)) or {}).get("iqm")) for c in conds] for a in arms], dtype=float)
-    fig = Figure(figsize=(max(6.0, 0.42 * len(conds) + 2.5), 1.0 + 0.55 * len(arms)), dpi=DPI,
-                 layout="constrained")
+    values = np.array([[_f((rows.get((a, c)) or {}).get("iqm")) for a in arms] for c in conds], dtype=float)
+    fig = Figure(figsize=(2.6 + 1.25 * len(arms), 1.2 + 0.26 * len(conds)), dpi=DPI, layout="constrained")
     ax = fig.subplots()
     im = ax.imshow(np.ma.masked_invalid(values), aspect="auto", cmap="viridis")
-    ax.set_xticks(range(len(conds)))
-    ax.set_xticklabels(conds, rotation=60, ha="right", fontsize=7)
-    ax.set_yticks(range(len(arms)))
-    ax.set_yticklabels(arms, fontsize=8)
-    for i, a in enumerate(arms):
-        for j, c in enumerate(conds):
+    ax.set_yticks(range(len(conds)))
+    ax.set_yticklabels(conds, fontsize=7)
+    ax.set_xticks(range(len(arms)))
+    ax.set_xticklabels(arms, rotation=20 if len(arms) > 3 else 0, ha="right" if len(arms) > 3 else "center",
+                       fontsize=8)
+    for i, c in enumerate(conds):
+        for j, a in enumerate(arms):
             r = rows.get((a, c)) or {}
             v, d = _f(r.get("iqm")), _f(r.get("drop_iqm"))
             if not math.isfinite(v):
                 continue
-            txt = f"{v:.1f}"
+            txt = f"{v:.2f}"
             if c != "in_distribution" and math.isfinite(d):
-                txt += f"\n{-d:+.1f}"  # the change from in-distribution: negative = worse
-            ax.text(j, i, txt, ha="center", va="center", fontsize=5.5, color="white")
-    cb = fig.colorbar(im, ax=ax, shrink=0.9)
+                txt += f" ({0.0 - d + 0.0:+.2f})"  # the change from in-distribution: negative = worse
+            ax.text(j, i, txt, ha="center", va="center", fontsize=6.5, color="white")
+    cb = fig.colorbar(im, ax=ax, shrink=0.6)
     cb.set_label(f"IQM {metric}", fontsize=8)
-    ax.set_title(f"IQM {metric} over seeds per arm and condition (second line: minus the drop from "
-                 "in-distribution)",
-                 fontsize=9)
+    ax.set_title(f"IQM {metric} over seeds (in brackets: change from in-distribution)", fontsize=9)
     return fig, figure_meta(fig, "robustness_heatmap")
 
 
@@ -156,9 +154,8 @@ def blocks(rec: Mapping[str, Any]) -> list[tuple[Any, ...]]:
             cells.append(_est(r, "iqm") + ("" if c["id"] == "in_distribution" else f"; drop {_est(r, 'drop')}"))
         table.append(cells)
     b.append(("table", ["condition", *(f"{a}: IQM survival s [95% CI]" for a in m["arms"])], table))
-    b.append(("img", figs["heatmap"]["file"], "IQM survival time per arm and condition; the second line of a "
-              "cell is the change from in-distribution, minus the drop (IQM of the per-seed drops): "
-              "negative = worse."))
+    b.append(("img", figs["heatmap"]["file"], "IQM survival time per arm and condition; in brackets the change "
+              "from in-distribution, i.e. minus the drop (IQM of the per-seed drops): negative = worse."))
     if "curves" in figs:
         b.append(("img", figs["curves"]["file"], "IQM survival time against the perturbation's level "
                   "(level 0 = in-distribution), bars = 95% stratified-bootstrap CIs, one line per arm."))

@@ -103,8 +103,9 @@ def pick_seed(scenario: str, config: Mapping[str, Any] | None, stack_size: int |
 
 def examples_figure(frames: Mapping[str, list[np.ndarray]], title: str = ""):
     """A (perturbations x levels) grid of grey frames with the level's parameter above each."""
-    from drivefx_core.report.figures import DPI  # sets the Agg backend
     from matplotlib.figure import Figure
+
+    from drivefx_core.report.figures import DPI  # sets the Agg backend
 
     names = list(frames)
     fig = Figure(figsize=(6.4, 1.62 * len(names) + 0.4), dpi=DPI, layout="constrained")

@@ -35,7 +35,13 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core.errors import ConfigError
-from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
+from drivefx_core.provenance import (
+    atomic_write_json,
+    atomic_write_text,
+    fingerprint,
+    now_iso,
+    read_json,
+)
 from drivefx_core.robustness import perturbations as P
 from drivefx_core.robustness.conditions import (
     IN_DISTRIBUTION,
@@ -250,6 +256,7 @@ def run_trial_cells(job: TrialJob, log: Callable[[str], None] | None = None) -> 
             ev_dict = ev.to_dict()
             done["steps"] += sum(e.steps for e in ev.episodes)
         seconds = time.perf_counter() - t0
+        path.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_json(path, {"format": CELL_FORMAT, "created": now_iso(), "key": _cell_key(trial, c),
                                  "source": source, "seconds": round(seconds, 3), "evaluation": ev_dict})
         done["computed"] += 1
@@ -293,13 +300,26 @@ def run_robustness(
     matrix = write_matrix(plan, reps=reps, run=counts)
     if examples:
         try:
-            from drivefx_core.robustness.images import write_examples
-
-            write_examples(plan.trials[0]["trial"], plan.out / "perturbations.png")
+            _examples(plan)
         except Exception as exc:  # an example image never fails the matrix
             first = (str(exc).strip().splitlines() or [""])[0]
             say(f"no example image: {type(exc).__name__}: {first}")
     return matrix
+
+
+def _examples(plan: RobustnessPlan) -> None:
+    """``perturbations.png`` for the study's settings, unless it is there for the same ones."""
+    from drivefx_core.robustness.images import write_examples
+
+    trial: TrialRun = plan.trials[0]["trial"]
+    env = trial.config.env
+    key = fingerprint({"scenario": env.scenario, "config": env.config, "stack": env.stack_size,
+                       "seeds": trial.eval_seeds()[:10], "table": P.table()})
+    png, meta = plan.out / "perturbations.png", plan.out / "perturbations.json"
+    if png.is_file() and (read_json(meta) or {}).get("key") == key:
+        return
+    write_examples(trial, png)
+    atomic_write_json(meta, {"key": key, "created": now_iso()})
 
 
 # -- the matrix -----------------------------------------------------------------------------
@@ -328,22 +348,37 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
             for metric, key in METRICS.items():
                 scores.setdefault(c.id, {}).setdefault(metric, {}).setdefault(t["label"], {})[t["seed"]] = \
                     _score(eps, key)
+    trial0: TrialRun = plan.trials[0]["trial"]
+    conditions = [{"id": c.id, "kind": _kind(c), **c.parameters(trial0.scenario)} for c in plan.conditions]
+    inputs = fingerprint({"scores": scores, "conditions": conditions, "arms": arms, "reps": reps,
+                          "episodes": episodes_used})
+    old = read_matrix(plan.study)
+    if old is not None and old.get("inputs") == inputs:  # same cells, same statistics: nothing to redo
+        if run:
+            old["run"] = dict(run)
+            atomic_write_json(plan.out / "matrix.json", old)
+        return old
     rows = []
     ident = scores.get(IN_DISTRIBUTION, {})
+    # bootstrap once per arm and metric for in-distribution (~0.35 s per call at 2000 resamples)
+    base_stats = {m: aggregate({a: ident.get(m, {}).get(a, {}) for a in arms}, reps=reps) for m in METRICS}
     for c in plan.conditions:
         for metric in METRICS:
             per_arm = scores.get(c.id, {}).get(metric, {})
-            stats = aggregate({a: per_arm.get(a, {}) for a in arms}, reps=reps)
             base = ident.get(metric, {})
-            drops = {a: {s: base[a][s] - v for s, v in per_arm.get(a, {}).items() if s in base.get(a, {})}
-                     for a in arms}
-            drop_stats = aggregate(drops, reps=reps)
-            base_stats = aggregate({a: base.get(a, {}) for a in arms}, reps=reps)
+            if c.id == IN_DISTRIBUTION:
+                stats = base_stats[metric]
+                drop_stats = aggregate({a: {s: 0.0 for s in per_arm.get(a, {})} for a in arms}, reps=1)
+            else:
+                stats = aggregate({a: per_arm.get(a, {}) for a in arms}, reps=reps)
+                drops = {a: {s: base[a][s] - v for s, v in per_arm.get(a, {}).items() if s in base.get(a, {})}
+                         for a in arms}
+                drop_stats = aggregate(drops, reps=reps)
             for a in arms:
                 st, ds = stats[a], drop_stats[a]
                 iqm, mean = st.estimates["iqm"], st.estimates["mean"]
                 d_iqm = ds.estimates["iqm"]
-                b = base_stats[a].estimates["iqm"].value
+                b = base_stats[metric][a].estimates["iqm"].value
                 rel = d_iqm.value / abs(b) if _finite(b) and b != 0 and _finite(d_iqm.value) else math.nan
                 rows.append({
                     "arm": a, "condition": c.id, "kind": _kind(c), "scenario": c.scenario or "",
@@ -355,7 +390,6 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
                     "relative_drop": rel,
                     "per_seed": {str(s): v for s, v in sorted(st.per_seed.items())},
                 })
-    trial0: TrialRun = plan.trials[0]["trial"]
     record = {
         "format": MATRIX_FORMAT,
         "created": now_iso(),
@@ -363,7 +397,7 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
         "scenario": trial0.scenario,
         "arms": arms,
         "seeds": sorted({t["seed"] for t in plan.trials}),
-        "conditions": [{"id": c.id, "kind": _kind(c), **c.parameters(trial0.scenario)} for c in plan.conditions],
+        "conditions": conditions,
         "episodes": plan.episodes or trial0.config.eval.episodes,
         "eval_seeds": trial0.eval_seeds(plan.episodes),
         "deterministic": trial0.config.eval.deterministic,
@@ -377,6 +411,7 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
         "reps": reps,
         "notices": list(plan.notices),
         "run": dict(run or {}),
+        "inputs": inputs,
         "rows": [{k: _clean(v) for k, v in r.items()} for r in rows],
     }
     plan.out.mkdir(parents=True, exist_ok=True)
