@@ -210,6 +210,8 @@ def evaluate_command(run, episodes, out, scenario, perturb):
         f"mean return {ev.mean_return:.3f} (sd {ev.std_return:.3f}), mean survival "
         f"{ev.mean_survival_s:.2f} s, crash rate {ev.crash_rate:.2f}, off-road rate {ev.off_road_rate:.2f}"
     )
+    if condition:
+        click.echo(f"Condition: {condition.lstrip(', ')} (docs/robustness.md)")
     if out:
         click.echo(f"Wrote {out}")
 

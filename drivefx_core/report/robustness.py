@@ -80,10 +80,11 @@ def curves_figure(matrix: Mapping[str, Any], metric: str = METRIC):
             ys = [r["iqm"] for _, r in pts]
             lo = [r["iqm"] - r["iqm_ci95_low"] if r.get("iqm_ci95_low") is not None else 0 for _, r in pts]
             hi = [r["iqm_ci95_high"] - r["iqm"] if r.get("iqm_ci95_high") is not None else 0 for _, r in pts]
-            eb = ax.errorbar(np.array(xs) + 0.04 * (k - (len(arms) - 1) / 2), ys, yerr=[lo, hi],
-                             marker="o", markersize=3, capsize=2, linewidth=1.2,
-                             color=PALETTE[k % len(PALETTE)], label=a)
-            eb.lines[0].set_gid(f"line:{a}")
+            x = np.array(xs) + 0.04 * (k - (len(arms) - 1) / 2)  # arms side by side
+            colour = PALETTE[k % len(PALETTE)]
+            (line,) = ax.plot(x, ys, marker="o", markersize=3, linewidth=1.2, color=colour, label=a)
+            line.set_gid(f"line:{a}")
+            ax.errorbar(x, ys, yerr=[lo, hi], fmt="none", capsize=2, linewidth=1.0, color=colour)
         ax.set_title(p, fontsize=9)
         ax.set_xticks([0, 1, 2, 3])
         ax.set_xlabel("level", fontsize=8)

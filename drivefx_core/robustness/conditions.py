@@ -169,13 +169,27 @@ def env_settings(trial: TrialRun, condition: Condition) -> tuple[str, dict[str, 
     return target, env_options(trial.config.env.stack_size, cfg or None)
 
 
-def make_condition_env(trial: TrialRun, condition: Condition, model: Any = None):
-    """The env of ``condition`` (perturbation wrapper included); checks the model's spaces."""
+def make_condition_env(trial: TrialRun, condition: Condition, model: Any = None,
+                       cache: dict[str, Any] | None = None):
+    """The env of ``condition`` (perturbation wrapper included); checks the model's spaces.
+
+    ``cache``: base envs by their settings, reused across conditions that differ only in
+    observation perturbations (every episode resets with its seed, so reuse changes
+    nothing; the caller closes them). Without it the env is the caller's to close.
+    """
+    from drivefx_core.provenance import fingerprint
     from drivefx_core.scenarios import make_env
 
     check_condition(trial, condition)
     target, opts = env_settings(trial, condition)
-    env = P.wrap(make_env(target, **opts), condition.perturbations)
+    key = fingerprint({"scenario": target, **opts})
+    if cache is not None and key in cache:
+        base = cache[key]
+    else:
+        base = make_env(target, **opts)
+        if cache is not None:
+            cache[key] = base
+    env = P.wrap(base, condition.perturbations)
     if model is not None:
         _check_spaces(model, env, target, trial)
     return env
@@ -208,19 +222,24 @@ def load_model(trial: TrialRun):
         return PPO.load(trial.model_path, device="cpu")
 
 
-def evaluate_trial(trial: TrialRun, condition: Condition, seeds: Sequence[int], model: Any = None):
-    """Play ``seeds`` under ``condition`` with the trial's model: an ``Evaluation``."""
+def evaluate_trial(trial: TrialRun, condition: Condition, seeds: Sequence[int], model: Any = None,
+                   env_cache: dict[str, Any] | None = None):
+    """Play ``seeds`` under ``condition`` with the trial's model: an ``Evaluation``.
+
+    ``env_cache``: see :func:`make_condition_env` (the caller closes its envs).
+    """
     from drivefx_core.evaluation import evaluate
 
     check_condition(trial, condition)
     model = model if model is not None else load_model(trial)
-    env = make_condition_env(trial, condition, model)
+    env = make_condition_env(trial, condition, model, env_cache)
     target = condition.scenario or trial.scenario
     try:
         return evaluate(model, target, seeds=list(seeds), env=env,
                         deterministic=trial.config.eval.deterministic)
     finally:
-        env.close()
+        if env_cache is None:
+            env.close()
 
 
 def evaluate_run_under(

@@ -233,8 +233,19 @@ def run_trial_cells(job: TrialJob, log: Callable[[str], None] | None = None) -> 
     say = log or (lambda _m: None)
     trial = load_trial(job.run)
     seeds = trial.eval_seeds(job.episodes)
-    model = None
     done = {"computed": 0, "cached": 0, "seconds": [], "steps": 0}
+    envs: dict[str, Any] = {}  # base envs shared by the conditions that only wrap observations
+    try:
+        _fill(job, trial, seeds, envs, done, say)
+    finally:
+        for env in envs.values():
+            env.close()
+    return done
+
+
+def _fill(job: TrialJob, trial: TrialRun, seeds: list[int], envs: dict[str, Any], done: dict[str, Any],
+          say: Callable[[str], None]) -> None:
+    model = None
     for c in job.conditions:
         path = cell_path(job.out, job.folder, job.seed, c)
         if cached_cell(path, trial, c, seeds) is not None:
@@ -252,7 +263,7 @@ def run_trial_cells(job: TrialJob, log: Callable[[str], None] | None = None) -> 
 
                 torch.set_num_threads(max(1, int(job.torch_threads)))
                 model = load_model(trial)
-            ev = evaluate_trial(trial, c, seeds, model)
+            ev = evaluate_trial(trial, c, seeds, model, envs)
             ev_dict = ev.to_dict()
             done["steps"] += sum(e.steps for e in ev.episodes)
         seconds = time.perf_counter() - t0
@@ -263,7 +274,6 @@ def run_trial_cells(job: TrialJob, log: Callable[[str], None] | None = None) -> 
         if source == "evaluated":
             done["seconds"].append(seconds)
         say(f"{job.folder} seed {job.seed}: {c.id} ({source}, {seconds:.1f} s)")
-    return done
 
 
 def run_robustness(
@@ -333,14 +343,15 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
     """Read the plan's cells and write ``matrix.json`` and ``matrix.csv``; return the JSON dict."""
     from drivefx_core.report.stats import DEFAULT_REPS, aggregate
 
-    reps = reps or DEFAULT_REPS
+    reps = reps or (read_matrix(plan.study) or {}).get("reps") or DEFAULT_REPS  # a rerun keeps its reps
     arms = list(dict.fromkeys(t["label"] for t in plan.trials))
+    conds = _matrix_conditions(plan)
     scores: dict[str, dict[str, dict[str, dict[int, float]]]] = {}  # cond -> metric -> arm -> seed
     episodes_used: dict[str, int] = {}
     for t in plan.trials:
         trial: TrialRun = t["trial"]
         seeds = trial.eval_seeds(plan.episodes)
-        for c in plan.conditions:
+        for c in conds:
             eps = cached_cell(cell_path(plan.out, t["folder"], t["seed"], c), trial, c, seeds)
             if eps is None:
                 continue
@@ -349,7 +360,8 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
                 scores.setdefault(c.id, {}).setdefault(metric, {}).setdefault(t["label"], {})[t["seed"]] = \
                     _score(eps, key)
     trial0: TrialRun = plan.trials[0]["trial"]
-    conditions = [{"id": c.id, "kind": _kind(c), **c.parameters(trial0.scenario)} for c in plan.conditions]
+    conds = [c for c in conds if c.id in scores]  # conditions without any cell: not in the matrix
+    conditions = [{"id": c.id, "kind": _kind(c), **c.parameters(trial0.scenario)} for c in conds]
     inputs = fingerprint({"scores": scores, "conditions": conditions, "arms": arms, "reps": reps,
                           "episodes": episodes_used})
     old = read_matrix(plan.study)
@@ -362,7 +374,7 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
     ident = scores.get(IN_DISTRIBUTION, {})
     # bootstrap once per arm and metric for in-distribution (~0.35 s per call at 2000 resamples)
     base_stats = {m: aggregate({a: ident.get(m, {}).get(a, {}) for a in arms}, reps=reps) for m in METRICS}
-    for c in plan.conditions:
+    for c in conds:
         for metric in METRICS:
             per_arm = scores.get(c.id, {}).get(metric, {})
             base = ident.get(metric, {})
@@ -418,6 +430,40 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
     atomic_write_json(plan.out / "matrix.json", record)
     atomic_write_text(plan.out / "matrix.csv", _csv(rows))
     return record
+
+
+def condition_from_id(cid: str) -> Condition:
+    """The :class:`Condition` of an id (``scenario=merge+delay=1``)."""
+    from drivefx_core.robustness.conditions import parse_condition
+
+    if cid == IN_DISTRIBUTION:
+        return Condition()
+    parts = cid.split("+")
+    scenario = parts[0].partition("=")[2] if parts[0].startswith("scenario=") else None
+    return parse_condition(scenario, [p for p in parts if not p.startswith("scenario=")])
+
+
+def _order(c: Condition) -> tuple:
+    from drivefx_core.scenarios import list_scenarios
+
+    names = [s.name for s in list_scenarios()]
+    perts = list(P.PERTURBATIONS)
+    return (bool(c.perturbations), names.index(c.scenario) if c.scenario else -1,
+            [(perts.index(n), lv) for n, lv in c.perturbations])
+
+
+def _matrix_conditions(plan: RobustnessPlan) -> list[Condition]:
+    """The plan's conditions and those of the matrix already written (a filtered run extends it)."""
+    conds = list(plan.conditions)
+    old = read_matrix(plan.study) or {}
+    for c in old.get("conditions", []):
+        try:
+            cond = condition_from_id(c["id"])
+        except (ConfigError, KeyError):  # a perturbation that no longer exists
+            continue
+        if cond not in conds:
+            conds.append(cond)
+    return sorted(conds, key=_order)
 
 
 CSV_FIELDS = ("arm", "condition", "kind", "scenario", "perturbation", "level", "metric", "seeds", "episodes",
