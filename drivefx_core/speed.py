@@ -345,10 +345,12 @@ def cache_key(
 
 
 def synchronize(device: Any) -> None:
+    """Wait for ``device``'s queued kernels (CUDA launches return before they run); no-op on CPU."""
     import torch
 
-    if resolve_device(device).type == "cuda":
-        torch.cuda.synchronize()
+    dev = resolve_device(device)
+    if dev.type == "cuda":
+        torch.cuda.synchronize(dev)  # that device's queue, not only the current device's
 
 
 def train_step_fn(module, device: Any, batch_size: int, obs_shape: Sequence[int], seed: int = 0,

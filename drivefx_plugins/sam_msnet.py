@@ -137,15 +137,28 @@ class _ChannelMeanMax(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, x: torch.Tensor) -> torch.Tensor:
-        mx = x.amax(dim=1, keepdim=True)
-        ctx.save_for_backward(x, mx)
-        return torch.cat([_channel_mean(x), mx], dim=1)
+        with _in_input_dtype(x):
+            mx = x.amax(dim=1, keepdim=True)
+            ctx.save_for_backward(x, mx)
+            return torch.cat([_channel_mean(x), mx], dim=1)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx: Any, g: torch.Tensor) -> torch.Tensor:
         x, mx = ctx.saved_tensors
         return _mean_max_grad(x, mx, g)
+
+
+def _in_input_dtype(x: torch.Tensor) -> Any:
+    """Autocast off: the block's hand-written forwards compute in their input's dtype.
+
+    Their backwards assume every saved map has one dtype (the caller casts the
+    weights to the map's). Autocast's per-op lists would break that: CUDA's runs
+    ``sum`` in float32 (the channel mean of a bf16 map would come out float32
+    and meet bf16 gradients in ``convolution_backward``), and CPU's would run the
+    attention conv of a float32 map in bf16. The C++ path does the same.
+    """
+    return torch.autocast(x.device.type, enabled=False)
 
 
 def _is_nhwc(x: torch.Tensor) -> bool:
@@ -196,7 +209,8 @@ class _SameConv(torch.autograd.Function):
     def forward(ctx: Any, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         ctx.save_for_backward(x, w)
         ctx.padding = w.shape[-1] // 2
-        return F.conv2d(x, w, b, padding=ctx.padding)
+        with _in_input_dtype(x):
+            return F.conv2d(x, w, b, padding=ctx.padding)
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -266,14 +280,15 @@ class _AttendAndPool(torch.autograd.Function):
         # channel reductions and the first-max routing are fast on NCHW, pooling on NHWC:
         # a channels_last f is copied to NCHW once here (and its gradient back once)
         f = f.contiguous()
-        mx = f.amax(dim=1, keepdim=True)
-        pooled = torch.cat([_channel_mean(f), mx], dim=1).contiguous(memory_format=torch.channels_last)
-        pad = w.shape[-1] // 2
-        a = torch.sigmoid(F.conv2d(pooled, w, b, padding=pad))
-        y = torch.empty_like(f, memory_format=torch.channels_last)
-        torch.mul(f, 1.0 + a, out=y)
-        out, idx = F.max_pool2d(y, 2, return_indices=True)  # channels_last, like y
-        del y
+        with _in_input_dtype(f):
+            mx = f.amax(dim=1, keepdim=True)
+            pooled = torch.cat([_channel_mean(f), mx], dim=1).contiguous(memory_format=torch.channels_last)
+            pad = w.shape[-1] // 2
+            a = torch.sigmoid(F.conv2d(pooled, w, b, padding=pad))
+            y = torch.empty_like(f, memory_format=torch.channels_last)
+            torch.mul(f, 1.0 + a, out=y)
+            out, idx = F.max_pool2d(y, 2, return_indices=True)  # channels_last, like y
+            del y
         ctx.save_for_backward(f, mx, pooled, w, a, idx.contiguous())
         return out if ctx.nhwc else out.contiguous()
 
