@@ -72,6 +72,9 @@ class PolicyConfig:
 
     pi: list[int] = field(default_factory=lambda: [64, 64])
     vf: list[int] = field(default_factory=lambda: [64, 64])
+    #: initial log standard deviation of the Gaussian action noise (SB3's default 0.0:
+    #: std 1 over the whole [-1, 1] steering range; rl-zoo3's CarRacing PPO uses -2)
+    log_std_init: float = 0.0
 
 
 @dataclass
@@ -406,7 +409,7 @@ _CONVERTERS: dict[str, dict[str, Any]] = {
         "resize": _as_bool,
         "options": _as_dict,
     },
-    "policy": {"pi": _as_int_list, "vf": _as_int_list},
+    "policy": {"pi": _as_int_list, "vf": _as_int_list, "log_std_init": _as_float},
     "ppo": {
         "learning_rate": _as_float,
         "n_steps": _as_int,

@@ -592,6 +592,8 @@ class _TrialRun:
         set_random_seed(spec.seed)
         pk = policy_kwargs(spec.extractor, net_arch=cfg.net_arch(), device=cfg.ppo.device,
                            obs_shape=vec_env.observation_space.shape, **dict(spec.extractor_kwargs))
+        if cfg.policy.log_std_init != 0.0:  # SB3's default otherwise: keep its saved kwargs as they were
+            pk["log_std_init"] = cfg.policy.log_std_init
         model = PPO("CnnPolicy", vec_env, policy_kwargs=pk, seed=spec.seed, verbose=0, **cfg.ppo_kwargs())
         vec_env.seed(env_seed)  # PPO(seed=...) re-seeded the envs with seed + i
         return model, None, 0.0
