@@ -24,10 +24,6 @@ NORM_MODES = ("freeze", "train", "group")
 _BN_TYPES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
 
 
-def has_batchnorm(module: nn.Module) -> bool:
-    return any(isinstance(m, _BN_TYPES) for m in module.modules())
-
-
 def batchnorm_to_groupnorm(module: nn.Module, max_groups: int = 32) -> nn.Module:
     """Replace every BatchNorm2d in ``module`` (in place) by GroupNorm, keeping affine weights."""
     for name, child in list(module.named_children()):

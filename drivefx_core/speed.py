@@ -249,10 +249,6 @@ def policy_speed_kwargs(settings: Mapping[str, Any]) -> dict[str, Any]:
     return {**speed_kwargs(settings), "fused_adam": bool(settings.get("fused_adam", False))}
 
 
-def is_default(settings: Mapping[str, Any]) -> bool:
-    return all(settings.get(k, v) == v for k, v in SPEED_DEFAULTS.items())
-
-
 # -- the cache ------------------------------------------------------------------------
 
 
