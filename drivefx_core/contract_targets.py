@@ -142,7 +142,9 @@ def select_targets(
 
     def wanted_plugin(plugin: str) -> bool:
         info = plugins.get(plugin)
-        return dists is None or (info is not None and normalise_distribution(info.distribution) in dists)
+        return dists is None or (
+            info is not None and normalise_distribution(info.distribution) in dists
+        )
 
     def matches(name: str) -> bool:
         return any(fnmatch.fnmatchcase(name, p) for p in patterns)
@@ -150,13 +152,17 @@ def select_targets(
     targets: dict[str, ContractTarget] = {}
     for spec in reg.list():
         if matches(spec.name) and wanted_plugin(spec.plugin):
-            targets[spec.name] = ContractTarget(spec.name, spec.plugin, spec.distribution, spec.version)
+            targets[spec.name] = ContractTarget(
+                spec.name, spec.plugin, spec.distribution, spec.version
+            )
     problems: list[ContractTarget] = []
     for name, plugin in sorted(reg.broken_extractors().items()):
         if matches(name) and wanted_plugin(plugin):
             info = plugins[plugin]
             problems.append(
-                ContractTarget(name, plugin, info.distribution, info.version, _load_error(reg, name))
+                ContractTarget(
+                    name, plugin, info.distribution, info.version, _load_error(reg, name)
+                )
             )
     for name, owners in sorted(reg.conflicts().items()):
         if matches(name) and any(wanted_plugin(p) for p in owners):
@@ -180,7 +186,9 @@ def select_targets(
                     f"no extractor matches {pattern!r}. Run `drivefx list-extractors` to see them all."
                 )
             spec = reg.get(pattern)  # resolved on demand, or the registry's one-line error
-            targets[spec.name] = ContractTarget(spec.name, spec.plugin, spec.distribution, spec.version)
+            targets[spec.name] = ContractTarget(
+                spec.name, spec.plugin, spec.distribution, spec.version
+            )
     ordered = [targets[n] for n in sorted(targets, key=_natural_key)]
     return ordered + problems
 

@@ -59,13 +59,19 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 @pytest.hookimpl(tryfirst=True)
-def pytest_load_initial_conftests(early_config: pytest.Config, parser: pytest.Parser, args: list[str]) -> None:
+def pytest_load_initial_conftests(
+    early_config: pytest.Config, parser: pytest.Parser, args: list[str]
+) -> None:
     # argparse hands a bare `--drivefx-contract` the next word as its PATTERN, so
     # `pytest --drivefx-contract tests/` would lose its path: keep paths as paths.
     invocation = early_config.invocation_params.dir
     for i, arg in enumerate(args[:-1]):
         word = args[i + 1]
-        if arg == OPTION and not word.startswith("-") and (invocation / word.split("::")[0]).exists():
+        if (
+            arg == OPTION
+            and not word.startswith("-")
+            and (invocation / word.split("::")[0]).exists()
+        ):
             args[i] = f"{OPTION}={AUTO}"
 
 
@@ -134,7 +140,10 @@ class ContractItem(pytest.Item):
         self.user_properties.append(("drivefx_checks", [r.to_dict() for r in results]))
         failed = [r for r in results if not r.passed]
         if failed:
-            lines = [r.message + (f"\n  (raised at {r.raised_at})" if r.raised_at else "") for r in failed]
+            lines = [
+                r.message + (f"\n  (raised at {r.raised_at})" if r.raised_at else "")
+                for r in failed
+            ]
             raise ContractFailure("\n".join(lines))
 
     def repr_failure(self, excinfo: pytest.ExceptionInfo[BaseException], style=None):
@@ -155,18 +164,25 @@ class ContractCollector(pytest.Collector):
 
     def collect(self) -> list[pytest.Item]:
         return [
-            ContractItem.from_parent(self, name=f"{self.name}[{t.name}]", nodeid=f"{self.name}[{t.name}]", target=t)
+            ContractItem.from_parent(
+                self, name=f"{self.name}[{t.name}]", nodeid=f"{self.name}[{t.name}]", target=t
+            )
             for t in self.targets
         ]
 
 
 @pytest.hookimpl(tryfirst=True)  # before -k/-m deselection, so those apply to contract tests too
-def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list[pytest.Item]) -> None:
+def pytest_collection_modifyitems(
+    session: pytest.Session, config: pytest.Config, items: list[pytest.Item]
+) -> None:
     selection = _selection(config)
     if selection is None:
         return
     collector = ContractCollector.from_parent(
-        session, name="drivefx-contract", nodeid="drivefx-contract", targets=_targets(config, selection)
+        session,
+        name="drivefx-contract",
+        nodeid="drivefx-contract",
+        targets=_targets(config, selection),
     )
     # through the collection hooks, so reporters count and list these tests like any others
     config.hook.pytest_collectstart(collector=collector)

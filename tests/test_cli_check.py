@@ -35,11 +35,14 @@ def test_a_broken_extractor_or_plugin_makes_it_exit_1(tmp_path):
     assert list(rows) == ["tp_explodes", "tp_halfused", "tp_small", "tp_wide", "drivefx_broken:*"]
     assert rows["tp_small"]["passed"] and rows["tp_wide"]["passed"]
     assert [c["check"] for c in rows["tp_small"]["checks"]] == [
-        "forward/backward/batch (1, 150, 150)", "forward/backward/batch (4, 150, 150)",
+        "forward/backward/batch (1, 150, 150)",
+        "forward/backward/batch (4, 150, 150)",
     ]
     halfused = rows["tp_halfused"]["checks"][0]
     assert not halfused["passed"] and halfused["seconds"] > 0
-    assert halfused["message"].startswith("extractor 'tp_halfused' fails 'gradients (1, 150, 150)': 2 trainable")
+    assert halfused["message"].startswith(
+        "extractor 'tp_halfused' fails 'gradients (1, 150, 150)': 2 trainable"
+    )
     explodes = rows["tp_explodes"]["checks"][0]
     assert "RuntimeError: factory boom" in explodes["message"]
     assert explodes["raised_at"].endswith("in explodes")
@@ -52,5 +55,9 @@ def test_a_broken_extractor_or_plugin_makes_it_exit_1(tmp_path):
 
 
 def test_unknown_names_are_one_line_errors():
-    assert_one_line_error(run_cli("check", "resnet19"), "unknown extractor 'resnet19'", "Did you mean")
-    assert_one_line_error(run_cli("check", "zz*"), "no extractor matches 'zz*'", "drivefx list-extractors")
+    assert_one_line_error(
+        run_cli("check", "resnet19"), "unknown extractor 'resnet19'", "Did you mean"
+    )
+    assert_one_line_error(
+        run_cli("check", "zz*"), "no extractor matches 'zz*'", "drivefx list-extractors"
+    )

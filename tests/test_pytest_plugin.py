@@ -38,7 +38,10 @@ def project(pytester: pytest.Pytester) -> pytest.Pytester:
     return pytester
 
 
-@pytest.mark.skipif(not ENTRY_POINT, reason="drivefx is installed without its pytest11 entry point: pip install -e .")
+@pytest.mark.skipif(
+    not ENTRY_POINT,
+    reason="drivefx is installed without its pytest11 entry point: pip install -e .",
+)
 def test_the_plugin_comes_through_its_entry_point(pytester):
     pytester.makepyfile(
         test_plugin_loaded="""
@@ -112,7 +115,10 @@ def test_broken_extractors_and_plugins_fail_with_the_kits_message(project):
         ]
     )
     result.stdout.fnmatch_lines(
-        ["*_ drivefx-contract[[]drivefx_broken:[*][]] _*", "plugin 'drivefx_broken' * is broken: *needs libfoo*"]
+        [
+            "*_ drivefx-contract[[]drivefx_broken:[*][]] _*",
+            "plugin 'drivefx_broken' * is broken: *needs libfoo*",
+        ]
     )
     assert "Traceback" not in out and "drivefx_core" not in out  # no internal frames
 
@@ -120,20 +126,29 @@ def test_broken_extractors_and_plugins_fail_with_the_kits_message(project):
 def test_selection_by_pattern_by_pyproject_name_and_by_ini(project, tmp_path, monkeypatch):
     # installed normally (outside the checkout): its pyproject.toml names it
     elsewhere = tmp_path / "site-packages"
-    make_plugin_dist(elsewhere, "drivefx-elsewhere", "drivefx_elsewhere", GOOD_PAIR.replace("tp_", "far_"))
+    make_plugin_dist(
+        elsewhere, "drivefx-elsewhere", "drivefx_elsewhere", GOOD_PAIR.replace("tp_", "far_")
+    )
     monkeypatch.setenv("PYTHONPATH", f"{elsewhere}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
     (project.path / "tox.ini").unlink()  # makeini writes tox.ini
     project.makepyprojecttoml('[project]\nname = "drivefx_Elsewhere"\n')
     by_name = _pytest(project, "--drivefx-contract", "--co", "-q")
     # the named distribution, and the one whose code is in the checkout
     by_name.stdout.fnmatch_lines(
-        ["drivefx-contract[[]far_small[]]", "drivefx-contract[[]far_wide[]]", "drivefx-contract[[]tp_small[]]",
-         "drivefx-contract[[]tp_wide[]]", "4 tests collected*"]
+        [
+            "drivefx-contract[[]far_small[]]",
+            "drivefx-contract[[]far_wide[]]",
+            "drivefx-contract[[]tp_small[]]",
+            "drivefx-contract[[]tp_wide[]]",
+            "4 tests collected*",
+        ]
     )
 
     project.makeini("[pytest]\ndrivefx_contract = tp_w*, nature_cnn\n")
     by_ini = _pytest(project, "--co", "-q")
-    by_ini.stdout.fnmatch_lines(["drivefx-contract[[]nature_cnn[]]", "drivefx-contract[[]tp_wide[]]", "2 tests collected*"])
+    by_ini.stdout.fnmatch_lines(
+        ["drivefx-contract[[]nature_cnn[]]", "drivefx-contract[[]tp_wide[]]", "2 tests collected*"]
+    )
 
     unknown = _pytest(project, "--drivefx-contract=tp_smal")  # the option overrides the ini value
     unknown.assert_outcomes(failed=1)

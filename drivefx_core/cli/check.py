@@ -17,13 +17,20 @@ from drivefx_core.contract_targets import ContractTarget, select_targets
 from drivefx_core.testing import CONTRACT_SHAPES, contract_checks, forward_check, iter_contract
 
 
-def check_rows(targets: list[ContractTarget], *, ppo: bool = True, console: Console | None = None) -> list[dict[str, Any]]:
+def check_rows(
+    targets: list[ContractTarget], *, ppo: bool = True, console: Console | None = None
+) -> list[dict[str, Any]]:
     """Run the contract on each target; one row per target with its checks' results."""
     rows = []
     for target in targets:
         row: dict[str, Any] = {
-            "extractor": target.name, "plugin": target.plugin, "distribution": target.distribution,
-            "version": target.version, "passed": False, "seconds": 0.0, "load_error": target.load_error,
+            "extractor": target.name,
+            "plugin": target.plugin,
+            "distribution": target.distribution,
+            "version": target.version,
+            "passed": False,
+            "seconds": 0.0,
+            "load_error": target.load_error,
             "checks": [],
         }
         if target.load_error is None:
@@ -33,8 +40,13 @@ def check_rows(targets: list[ContractTarget], *, ppo: bool = True, console: Cons
             row["passed"] = all(c["passed"] for c in row["checks"])
         if console is not None:  # progress: a contract takes seconds per extractor
             ok = sum(c["passed"] for c in row["checks"])
-            console.log(escape(f"{target.name}: {ok}/{len(row['checks'])} checks passed in {row['seconds']:.1f}s"
-                               if target.load_error is None else f"{target.name}: not loaded"))
+            console.log(
+                escape(
+                    f"{target.name}: {ok}/{len(row['checks'])} checks passed in {row['seconds']:.1f}s"
+                    if target.load_error is None
+                    else f"{target.name}: not loaded"
+                )
+            )
         rows.append(row)
     return rows
 
@@ -75,7 +87,9 @@ def _table(rows: list[dict[str, Any]], checks: list[str]) -> Table:
 @click.command("check")
 @click.argument("names", nargs=-1)
 @click.option("--no-ppo", is_flag=True, help="Skip the PPO learn + save/load check (quicker).")
-@click.option("--json", "as_json", is_flag=True, help="Print a JSON list of results instead of a table.")
+@click.option(
+    "--json", "as_json", is_flag=True, help="Print a JSON list of results instead of a table."
+)
 def check_command(names: tuple[str, ...], no_ppo: bool, as_json: bool) -> None:
     """Run the extractor contract on NAMES (names or fnmatch patterns, e.g. 'sam*'; default all).
 
@@ -93,10 +107,13 @@ def check_command(names: tuple[str, ...], no_ppo: bool, as_json: bool) -> None:
         out = Console()
         out.print(_table(rows, contract_checks(ppo=not no_ppo)))
         for r in failed:
-            messages = [r["load_error"]] if r["load_error"] else [c["message"] for c in r["checks"] if not c["passed"]]
+            messages = (
+                [r["load_error"]]
+                if r["load_error"]
+                else [c["message"] for c in r["checks"] if not c["passed"]]
+            )
             for m in messages:
                 out.print(f"[red]FAIL[/red] {escape(m)}", highlight=False, soft_wrap=True)
         out.print(f"{len(rows) - len(failed)} passed, {len(failed)} failed", highlight=False)
     if failed:
         sys.exit(1)
-
