@@ -718,7 +718,7 @@ def resolve_rollout(config: Config) -> tuple[Config, list[str]]:
         total = -(-steps // rollout) * rollout
         notices.append(
             f"PPO trains whole rollouts: train.steps={steps:,} becomes {total:,} steps "
-            f"({total // rollout} rollouts of {rollout})."
+            f"({total // rollout:,} rollouts of {rollout:,})."
         )
     return c, notices
 

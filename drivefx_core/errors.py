@@ -45,6 +45,37 @@ class ConfigError(DrivefxError, ValueError):
     """A configuration value, file or ``--set`` override that is not valid."""
 
 
+class DiskFullError(DrivefxError, OSError):
+    """No space left (or a quota or file-size limit) while writing a run's files."""
+
+    def __str__(self) -> str:  # the message alone, not OSError's "[Errno 28] ..."
+        return self.strerror or super().__str__()
+
+
+#: errno values that mean "the storage cannot take more", not a bug
+DISK_FULL_ERRNOS = frozenset({28, 122, 27})  # ENOSPC, EDQUOT, EFBIG
+
+
+def disk_full_cause(exc: BaseException | None) -> OSError | None:
+    """The ``OSError`` for a full disk in ``exc`` or its causes/contexts, or ``None``."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL_ERRNOS:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def disk_full_message(exc: OSError, where: str) -> str:
+    """One line: what filled up, that nothing finished is lost, and the fix."""
+    what = f" writing {exc.filename}" if getattr(exc, "filename", None) else ""
+    return (
+        f"no space left for {where} ({exc.strerror or 'disk full'}{what}); free some space and rerun "
+        "the same command: finished trials and checkpoints are kept and it resumes from the last one."
+    )
+
+
 def did_you_mean(name: str, choices: Iterable[str], n: int = 3) -> str:
     """Return ``" Did you mean: a, b?"`` for close matches of ``name``, or ``""``."""
     matches = difflib.get_close_matches(name, list(choices), n=n, cutoff=0.5)

@@ -176,7 +176,13 @@ def atomic_save_model(model: Any, path: str | os.PathLike) -> None:
     path = Path(path)
     tmp = _tmp_path(path, ".tmp.zip")
     try:
-        model.save(tmp)
+        # our own file object: on a failed write (a full disk) it is closed here, so the
+        # space of the unlinked temporary file comes back at once (a path left to SB3
+        # stays open in the traceback's frames, and the status could not be written)
+        with open(tmp, "wb") as fh:
+            model.save(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -204,3 +210,16 @@ def pid_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def process_start(pid: int) -> str | None:
+    """When process ``pid`` started (clock ticks since boot, from ``/proc``), or ``None``.
+
+    With the pid, it names one process: a pid the system reused for another
+    program has another start time.
+    """
+    try:
+        with open(f"/proc/{int(pid)}/stat", encoding="utf-8", errors="replace") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError, ValueError):
+        return None

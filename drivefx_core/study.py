@@ -44,7 +44,14 @@ from drivefx_core.config import (
     load_config,
     resolve_rollout,
 )
-from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
+from drivefx_core.errors import (
+    ConfigError,
+    DiskFullError,
+    DrivefxError,
+    did_you_mean,
+    disk_full_cause,
+    disk_full_message,
+)
 from drivefx_core.evaluation import env_options
 from drivefx_core.integrity import check_trial
 from drivefx_core.interrupt import stop_on_signals
@@ -56,6 +63,7 @@ from drivefx_core.provenance import (
     fingerprint,
     now_iso,
     pid_alive,
+    process_start,
     read_json,
     versions,
 )
@@ -232,7 +240,10 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
     try:
         import torch
 
-        with torch.no_grad(), loading_saved_model():
+        # with pretrained weights, load them for real: a corrupt file or one of another
+        # architecture is found here, not when each trial starts
+        weights = bool(kwargs.get("pretrained") or kwargs.get("weights"))
+        with torch.no_grad(), contextlib.nullcontext() if weights else loading_saved_model():
             DrivefxExtractor(obs_space, extractor=spec.name, **dict(kwargs))
     except DrivefxError:
         raise
@@ -357,8 +368,7 @@ def _check_existing_study(plan: StudyPlan) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"output folder {str(out)!r} is a file, not a folder; pass a folder path with --out.")
     lock = read_json(out / LOCK_FILE)
-    if lock and lock.get("pid") != os.getpid() and pid_alive(int(lock.get("pid", 0))) \
-            and lock.get("host") == _host():
+    if isinstance(lock, dict) and lock.get("pid") != os.getpid() and _lock_holder_alive(lock):
         raise ConfigError(
             f"study {str(out)!r} is being run by another drivefx process (pid {lock['pid']}); "
             "wait for it or stop it first."
@@ -435,6 +445,29 @@ def _recover_study_record(plan: StudyPlan) -> None:
     )
 
 
+def _lock_holder_alive(lock: Mapping[str, Any]) -> bool:
+    """The drivefx run that wrote ``lock`` still runs (same host, pid and start time).
+
+    A pid alone is not enough: after a crash or a reboot the system gives it to
+    another program, and the study would stay locked for no reason.
+    """
+    try:
+        pid = int(lock.get("pid", 0))
+    except (TypeError, ValueError):
+        return False
+    if lock.get("host") != _host() or not pid_alive(pid):
+        return False
+    started, now = lock.get("started"), process_start(pid)
+    if started is not None and now is not None:
+        return str(started) == now
+    try:  # a lock without a start time: at least the program must be Python (drivefx)
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            cmd = fh.read()
+    except OSError:
+        return True  # no /proc here: trust the pid
+    return b"python" in cmd or b"drivefx" in cmd
+
+
 def _host() -> str:
     import socket
 
@@ -488,7 +521,8 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
 @contextlib.contextmanager
 def _study_lock(out: Path):
     path = out / LOCK_FILE
-    atomic_write_json(path, {"pid": os.getpid(), "host": _host(), "since": now_iso()})
+    atomic_write_json(path, {"pid": os.getpid(), "host": _host(), "since": now_iso(),
+                             "started": process_start(os.getpid())})
     try:
         yield
     finally:
@@ -513,13 +547,22 @@ def run_study(
 ) -> Summary:
     """Run the plan's unfinished trials with ``executor`` and write the summary files."""
     executor = _executor(executor)
-    write_study_record(plan)
-    with stop_on_signals(), _study_lock(plan.out):
-        try:
-            executor.run(plan.specs, on_result)
-        finally:
+    try:
+        write_study_record(plan)
+        with stop_on_signals(), _study_lock(plan.out):
+            try:
+                executor.run(plan.specs, on_result)
+            except BaseException:
+                with contextlib.suppress(Exception):  # best effort: the first error is what counts
+                    summarize(plan.out).write()
+                raise
             summary = summarize(plan.out)
             summary.write()
+    except OSError as exc:
+        full = disk_full_cause(exc)
+        if full is None or isinstance(exc, DrivefxError):
+            raise
+        raise DiskFullError(full.errno, disk_full_message(full, f"study {plan.out}")) from None
     return summary
 
 

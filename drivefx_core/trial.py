@@ -37,7 +37,13 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, check_device, fingerprint_settings
-from drivefx_core.errors import ConfigError, DrivefxError
+from drivefx_core.errors import (
+    ConfigError,
+    DiskFullError,
+    DrivefxError,
+    disk_full_cause,
+    disk_full_message,
+)
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
 from drivefx_core.integrity import check_trial, move_aside, rebuilt_status, sha256_file
 from drivefx_core.interrupt import Interrupted, stop_on_signals
@@ -706,8 +712,20 @@ class _TrialRun:
         except BaseException as exc:
             if isinstance(exc, Exception) and received_signal() is None:
                 msg = f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
-                atomic_write_text(self.out / ERROR_FILE, traceback.format_exc())
-                self.write_status(state="failed", error=msg, finished=now_iso())
+                full = disk_full_cause(exc)
+                if full is not None:
+                    msg = disk_full_message(full, f"trial {self.out}")
+                # a full disk may refuse these too: the atomic writes leave the old files
+                # whole, and the failed temporary files are gone, so usually they fit
+                with contextlib.suppress(OSError):
+                    atomic_write_text(self.out / ERROR_FILE, traceback.format_exc())
+                try:
+                    self.write_status(state="failed", error=msg, finished=now_iso())
+                except OSError:
+                    if full is None:
+                        raise
+                if full is not None:  # every other trial would fail the same way: stop here
+                    raise DiskFullError(full.errno, msg) from None
                 return TrialResult(
                     label=spec.label or spec.extractor, extractor=spec.extractor, seed=spec.seed,
                     out=str(self.out), state="failed", resumed_from=self.status.get("resumed_from"),

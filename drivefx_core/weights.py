@@ -72,9 +72,13 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        if "weights_only" in str(exc) or "Weights only load failed" in first:
+            # torch's advice (weights_only=False) would run code from the file: never pass it on
+            first = "it holds Python objects besides tensors, which drivefx never unpickles"
         raise WeightsError(
             f"weights file {str(path)!r} could not be read ({type(exc).__name__}: "
-            f"{str(exc).splitlines()[0] if str(exc) else ''}); it is corrupt or not a state dict: "
+            f"{first[:200]}); it is corrupt or not a state dict: "
             "re-export it with torch.save(model.state_dict()) or safetensors."
         ) from None
     # checkpoints often nest the weights

@@ -193,7 +193,7 @@ def print_tables(result: dict[str, Any], console: Console) -> None:
 @click.option("--ppo-envs", type=int, default=1, show_default=True, help="Envs of the PPO run (SubprocVecEnv if > 1).")
 @click.option("--ppo-rollout", type=int, default=None, help="Steps per PPO rollout, all envs (default 128; 64 quick).")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of tables.")
-@click.option("--out", type=click.Path(dir_okay=False), default=None, help="Also write the JSON to this file.")
+@click.option("--out", default=None, metavar="FILE", help="Also write the JSON to this file (checked before measuring).")
 def bench_command(names, scenario, device, precision, channels_last, compile_, fused_adam, threads, repeats, quick,
                   no_env, no_ppo, no_memory, max_envs, ppo_envs, ppo_rollout, as_json, out) -> None:
     """Measure NAMES (extractors or fnmatch patterns; default: the paper's four and nature_cnn).

@@ -19,7 +19,7 @@ from drivefx_core.cli.extractors import describe_command, list_extractors_comman
 from drivefx_core.cli.report import report_command
 from drivefx_core.cli.scenarios import scenarios_command
 from drivefx_core.cli.study import compare_command, evaluate_command, train_command
-from drivefx_core.errors import DrivefxError
+from drivefx_core.errors import DrivefxError, disk_full_cause, disk_full_message
 from drivefx_core.interrupt import Interrupted, received, signal_name, stop_on_signals
 
 
@@ -32,6 +32,13 @@ class DrivefxGroup(click.Group):
                 return super().invoke(ctx)
         except DrivefxError as exc:
             click.echo(f"Error: {exc}", err=True)
+            sys.exit(2)
+        except OSError as exc:
+            full = disk_full_cause(exc)
+            if full is None:
+                raise
+            click.echo(f"Error: {disk_full_message(full, 'drivefx ' + (ctx.invoked_subcommand or ''))}",
+                       err=True)
             sys.exit(2)
         except KeyboardInterrupt as exc:
             # libraries (Ray) may re-raise a stop signal's Interrupted as a plain KeyboardInterrupt
