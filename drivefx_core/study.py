@@ -11,7 +11,8 @@ Folder of a study::
 
     <out>/study.json            settings, fingerprint, arms, seeds, trials, every command line
     <out>/summary.csv|.md       one row per extractor (arm): seeds done, return and survival
-                                mean with 95% t-interval over seeds, crash/off-road rates, time
+                                mean with a 95% stratified-bootstrap interval over seeds (the
+                                report's method; none below 3 seeds), crash/off-road rates, time
     <out>/<arm>/seed_<k>/       one trial folder each (see drivefx_core.trial)
 
 Rules for a rerun into an existing folder: finished trials are skipped, the others
@@ -674,6 +675,29 @@ def mean_ci(values: Sequence[float]) -> tuple[float, tuple[float, float] | None]
     return m, (m - half, m + half)
 
 
+#: fewer seeds than this: no interval (2 seeds made a t-interval 12.7 standard errors wide)
+MIN_SEEDS_FOR_INTERVAL = 3
+
+
+def seed_interval(values: Sequence[float]) -> tuple[float, tuple[float, float] | None]:
+    """Mean over seeds and its 95% interval, by the report's method (one method for both).
+
+    The percentile stratified bootstrap over seeds of ``drivefx_core.report.stats``
+    (rliable, same resamples and random seed): the interval stays within the seeds'
+    values, so survival is never negative. ``None`` with fewer than
+    :data:`MIN_SEEDS_FOR_INTERVAL` seeds.
+    """
+    if not values:
+        return math.nan, None
+    m = float(statistics.fmean(values))
+    if len(values) < MIN_SEEDS_FOR_INTERVAL:
+        return m, None
+    from drivefx_core.report.stats import aggregate  # scipy/arch load only here
+
+    est = aggregate({"arm": dict(enumerate(values))})["arm"].estimates["mean"]
+    return m, est.ci
+
+
 @dataclass
 class SummaryRow:
     label: str
@@ -752,8 +776,8 @@ class Summary:
             out.append([
                 r.label,
                 f"{r.seeds_done}/{r.seeds_total}",
-                _fmt_ci(r.return_mean, r.return_ci, 2),
-                _fmt_ci(r.survival_s_mean, r.survival_s_ci, 1),
+                _fmt_ci(r.return_mean, r.return_ci, 2, r.seeds_done),
+                _fmt_ci(r.survival_s_mean, r.survival_s_ci, 1, r.seeds_done),
                 _pct(r.crash_rate),
                 _pct(r.off_road_rate),
                 "n/a" if math.isnan(r.train_time_s_mean) else _duration(r.train_time_s_mean),
@@ -768,8 +792,9 @@ class Summary:
             f"# Study summary: {self.scenario}, {self.steps:,} steps",
             "",
             f"Mean over seeds of each trial's evaluation ({self.episodes} episodes, deterministic "
-            "actions, fixed evaluation seeds); 95% CI is a Student t-interval over seeds "
-            "(n/a with one seed).",
+            "actions, fixed evaluation seeds); 95% CI: percentile stratified bootstrap over seeds "
+            "(rliable, as in the report), given from "
+            f"{MIN_SEEDS_FOR_INTERVAL} seeds on: fewer are too few for an interval.",
             "",
             "| " + " | ".join(self.HEADERS) + " |",
             "|" + "|".join("---" for _ in self.HEADERS) + "|",
@@ -810,11 +835,11 @@ def _ci(ci: tuple[float, float] | None, i: int) -> str:
     return "n/a" if ci is None else repr(float(ci[i]))
 
 
-def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int) -> str:
+def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int, n: int | None = None) -> str:
     if math.isnan(m):
         return "n/a"
     if ci is None:
-        return f"{m:.{nd}f} (CI n/a)"
+        return f"{m:.{nd}f} (n={n}: too few seeds for an interval)" if n else f"{m:.{nd}f} (CI n/a)"
     return f"{m:.{nd}f} [{ci[0]:.{nd}f}, {ci[1]:.{nd}f}]"
 
 
@@ -851,8 +876,8 @@ def summarize(out: str | os.PathLike) -> Summary:
                 missing.append({"label": label, "seed": t["seed"], "state": res.state,
                                 "error": res.error, "folder": t["folder"]})
         vals = list(per_seed.values())
-        r_mean, r_ci = mean_ci([v["mean_return"] for v in vals])
-        s_mean, s_ci = mean_ci([v["mean_survival_s"] for v in vals])
+        r_mean, r_ci = seed_interval([v["mean_return"] for v in vals])
+        s_mean, s_ci = seed_interval([v["mean_survival_s"] for v in vals])
         rows.append(SummaryRow(
             label=label, extractor=arm["extractor"], pretrained=bool(arm.get("pretrained")),
             seeds_done=len(vals), seeds_total=len(trials),
@@ -948,6 +973,7 @@ __all__ = [
     "evaluate_run",
     "mean_ci",
     "plan_study",
+    "seed_interval",
     "plan_train",
     "run_study",
     "summarize",

@@ -194,3 +194,24 @@ def test_damaged_logs_and_checkpoints_of_a_finished_trial_change_nothing(finishe
     assert res.exit_code == 0, res.output
     assert "3 done already, 0 to run" in res.output
     assert len(_lines(res.output, "skipped (done before)")) == 3, res.output
+
+
+def test_summary_intervals_use_the_reports_method_and_need_three_seeds(finished, tmp_path):
+    """One interval method (the report's stratified bootstrap), never outside the seeds' values."""
+    from drivefx_core.report.stats import aggregate
+    from drivefx_core.study import summarize
+
+    row = summarize(finished).rows[0]
+    survival = {s: _evaluation(_trial(finished, s))["mean_survival_s"] for s in SEEDS}
+    lo, hi = row.survival_s_ci
+    assert min(survival.values()) - 1e-9 <= lo <= row.survival_s_mean <= hi <= max(survival.values()) + 1e-9
+    assert (lo, hi) == pytest.approx(aggregate({"x": survival})["x"].estimates["mean"].ci)
+    # two seeds: said plainly, not a t-interval 12.7 standard errors wide
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    shutil.rmtree(_trial(out, 2))
+    summary = summarize(out)
+    assert summary.rows[0].seeds_done == 2 and summary.rows[0].survival_s_ci is None
+    summary.write()
+    md = (out / "summary.md").read_text()
+    assert "(n=2: too few seeds for an interval)" in md and "t-interval" not in md
