@@ -180,3 +180,48 @@ def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     assert rerun.returncode == 0, err
     st = _status(trial)
     assert st["state"] == "done" and st["resumed_from"] >= 128
+
+
+def test_sigterm_to_a_ray_worker_marks_the_trial_and_ray_retries_it(tmp_path):
+    """Ray stops a worker with SIGTERM (a node drained, ``ray stop``): the trial records it,
+    checkpoints, and the retried task resumes from that checkpoint."""
+    ray = pytest.importorskip("ray")
+    from drivefx_core.config import parse_value
+    from drivefx_core.executors.ray_executor import RayExecutor
+    from drivefx_core.study import compare
+
+    out = tmp_path / "study"
+    trial = out / "nature_cnn" / "seed_0"
+    over = {k: parse_value(v) for k, _, v in (s.partition("=") for s in SETS)}
+    seen: dict = {}
+
+    def stopper():
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            st = _status(trial)
+            if st.get("phase") == "training" and int(st.get("timesteps") or 0) >= 128 \
+                    and _checkpoint_steps(trial) and st.get("pid"):
+                seen.update(pid=st["pid"])
+                os.kill(st["pid"], signal.SIGTERM)
+                while _status(trial).get("state") == "running" and time.time() < deadline:
+                    time.sleep(0.02)
+                seen.update(after=_status(trial))
+                return
+            time.sleep(0.05)
+
+    import threading
+
+    ray.init(num_cpus=1, include_dashboard=False, logging_level="warning")
+    try:
+        thread = threading.Thread(target=stopper, daemon=True)
+        thread.start()
+        results = []
+        compare(["nature_cnn"], steps=512, seeds=1, out=out, overrides=over,
+                executor=RayExecutor(), on_result=results.append)
+        thread.join(10)
+    finally:
+        ray.shutdown()
+    assert seen.get("after"), "the worker was not stopped"
+    assert seen["after"]["state"] == "interrupted" and "SystemExit" in seen["after"]["error"], seen
+    st = _status(trial)
+    assert results[0].state == "done" and st["attempts"] == 2 and st["resumed_from"] >= 128

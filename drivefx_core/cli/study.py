@@ -89,15 +89,20 @@ def _result_line(res) -> str:
 def train_command(extractor, scenario, steps, seed, out, config_file, sets, progress):
     """Train PPO with one EXTRACTOR and evaluate it (rerun the same command to resume)."""
     from drivefx_core.study import plan_train
-    from drivefx_core.trial import is_done, run_trial
+    from drivefx_core.trial import run_trial
 
     spec = plan_train(
         extractor, steps=positive_int(steps, "--steps"), seed=_seed(seed), scenario=scenario, out=out,
         config=config_file, sets=sets, command=sys.argv, progress=progress,
     )
     _echo_notices(spec.notices)
+    from drivefx_core.integrity import check_trial
+
+    damage = check_trial(spec.out)
+    if damage.damaged:
+        click.echo(f"Repair: {damage.describe()}; this run will {damage.plan_text()}.")
     cfg = spec.config
-    state = "already done, nothing to train" if is_done(spec.out) else "training"
+    state = "already done, nothing to train" if damage.done else "training"
     click.echo(
         f"Trial {spec.out}: {spec.label} seed {spec.seed}, scenario {cfg['env']['scenario']}, "
         f"{cfg['train']['steps']:,} steps ({state})."

@@ -241,7 +241,8 @@ class ProgressBoard:
         for h, j in (("trial", "left"), ("state", "left"), ("steps", "right"),
                      ("steps/s", "right"), ("attempt", "right")):
             t.add_column(h, justify=j, no_wrap=h == "trial")
-        style = {"done": "green", "skipped": "green", "failed": "red", "running": "cyan"}
+        style = {"done": "green", "skipped": "green", "failed": "red", "running": "cyan",
+                 "interrupted": "yellow", "damaged": "yellow"}
         for r in self.rows:
             state = f"{r.state} ({r.phase})" if r.state == "running" and r.phase else r.state
             if r.state == "failed" and r.error:
