@@ -517,7 +517,7 @@ class _TrialRun:
         line = format_command(spec.command) if spec.command else "(python API)"
         prev = ""
         with contextlib.suppress(OSError):
-            prev = (self.out / COMMAND_FILE).read_text(encoding="utf-8")
+            prev = (self.out / COMMAND_FILE).read_text(encoding="utf-8", errors="replace")
         atomic_write_text(self.out / COMMAND_FILE, prev + f"{now_iso()}  {line}\n")
 
     # -- logs on resume

@@ -215,3 +215,22 @@ def test_summary_intervals_use_the_reports_method_and_need_three_seeds(finished,
     summary.write()
     md = (out / "summary.md").read_text()
     assert "(n=2: too few seeds for an interval)" in md and "t-interval" not in md
+
+
+def test_a_resume_redoes_the_periodic_evaluation_the_stop_skipped(finished, tmp_path):
+    """Stopped after the checkpoint at step 64 was written, before the evaluation at 64."""
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    trial = _trial(out, 0)
+    st = json.loads((trial / "status.json").read_text())
+    st.update(state="running", phase="training", trained=False, timesteps=64)
+    (trial / "status.json").write_text(json.dumps(st))
+    for name in ("model.zip", "evaluation.json"):
+        (trial / name).unlink()
+    rows = (trial / "eval_curve.csv").read_text().splitlines()
+    (trial / "eval_curve.csv").write_text("\n".join(rows[:1]) + "\n")  # no evaluation yet
+    res = _compare(out)
+    assert res.exit_code == 0, res.output
+    assert "resumed from step 64" in res.output
+    kinds = [ln.split(",")[:2] for ln in (trial / "eval_curve.csv").read_text().splitlines()[1:]]
+    assert kinds == [["64", "periodic"], [str(STEPS), "final"]]
