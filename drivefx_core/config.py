@@ -72,6 +72,9 @@ class PolicyConfig:
 
     pi: list[int] = field(default_factory=lambda: [64, 64])
     vf: list[int] = field(default_factory=lambda: [64, 64])
+    #: initial log standard deviation of the Gaussian action noise (SB3's default 0.0:
+    #: std 1 over the whole [-1, 1] steering range; rl-zoo3's CarRacing PPO uses -2)
+    log_std_init: float = 0.0
 
 
 @dataclass
@@ -122,6 +125,7 @@ class StudyConfig:
     seeds: int = 3
     first_seed: int = 0
     pretrained: bool = False
+    jobs: int = 1  # trials at once on this machine, each in its own process; 0 = cores // n_envs
 
 
 SECTIONS: dict[str, type] = {
@@ -405,7 +409,7 @@ _CONVERTERS: dict[str, dict[str, Any]] = {
         "resize": _as_bool,
         "options": _as_dict,
     },
-    "policy": {"pi": _as_int_list, "vf": _as_int_list},
+    "policy": {"pi": _as_int_list, "vf": _as_int_list, "log_std_init": _as_float},
     "ppo": {
         "learning_rate": _as_float,
         "n_steps": _as_int,
@@ -445,6 +449,7 @@ _CONVERTERS: dict[str, dict[str, Any]] = {
         "seeds": _as_int,
         "first_seed": _as_int,
         "pretrained": _as_bool,
+        "jobs": _as_int,
     },
 }
 
@@ -493,6 +498,7 @@ def _check_ranges(c: Config) -> None:
             f"study.seeds={s.seeds} (--seeds) gives seeds {s.first_seed}..{last}; lower one of them."
         )
     _check(bool(s.extractors), "study.extractors", "a non-empty list", s.extractors)
+    _check(s.jobs >= 0, "study.jobs (--jobs)", ">= 0 (0 = auto: cores // train.n_envs)", s.jobs)
     if c.env.stack_size is not None:
         _check(c.env.stack_size >= 1, "env.stack_size", ">= 1 or null", c.env.stack_size)
     _check(c.extractor.features_dim >= 1, "extractor.features_dim", ">= 1", c.extractor.features_dim)

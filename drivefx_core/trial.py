@@ -9,10 +9,11 @@ process or on another machine and get the same folder::
     <trial>/command.txt      the command line of every attempt, one per line
     <trial>/status.json      state running|done|failed|interrupted, error, timings, attempts
     <trial>/progress.csv     SB3 logger (CSV); TensorBoard events next to it
-    <trial>/eval_curve.csv   periodic evaluation: return and survival vs steps
+    <trial>/eval_curve.csv   evaluation vs steps: untrained (step 0), periodic, final
     <trial>/checkpoints/     step_<N>.zip (+ .json meta), written atomically
     <trial>/model.zip        the final model
     <trial>/evaluation.json  final evaluation (evaluation.Evaluation.to_dict())
+    <trial>/evaluation_untrained.json  the same races with the step-0 network (drivefx_core.baselines)
     <trial>/error.txt        traceback of the last failure, if any
 
 Resume: a trial whose ``status.json`` says ``done`` and that has
@@ -72,6 +73,9 @@ PROGRESS_FILE = "progress.csv"
 PROGRESS_BEFORE_FILE = "progress.resumed.csv"
 ERROR_FILE = "error.txt"
 CHECKPOINT_DIR = "checkpoints"
+UNTRAINED_FILE = "evaluation_untrained.json"
+# eval_curve.csv rows a resume keeps (up to the checkpoint); "final" is written again
+CURVE_KEPT = ("untrained", "periodic")
 _CKPT_RE = re.compile(r"^step_(\d+)\.zip$")
 
 
@@ -105,6 +109,10 @@ class TrialSpec:
     :param command: the command line that asked for it.
     :param progress: draw a rich progress bar (only on a terminal).
     :param description: progress bar text.
+    :param speed_decision: how the arm's ``"auto"`` speed options became the concrete
+        values in ``extractor_kwargs`` (:func:`drivefx_core.speed.resolve_auto_options`),
+        or None when none was ``"auto"``. Recorded in config.json; the fingerprint
+        covers the concrete values.
     """
 
     extractor: str
@@ -117,6 +125,7 @@ class TrialSpec:
     command: tuple[str, ...] = ()
     progress: bool = False
     description: str = ""
+    speed_decision: Mapping[str, Any] | None = None
 
     @property
     def pretrained(self) -> bool:
@@ -141,6 +150,7 @@ class TrialSpec:
         d["config"] = dict(self.config)
         d["notices"] = list(self.notices)
         d["command"] = list(self.command)
+        d["speed_decision"] = dict(self.speed_decision) if self.speed_decision else None
         return d
 
     @classmethod
@@ -506,6 +516,7 @@ class _TrialRun:
                     "net_arch": cfg.net_arch(),
                 },
                 "notices": list(spec.notices),
+                "speed_decision": dict(spec.speed_decision) if spec.speed_decision else None,
                 "fingerprint": spec.fingerprint,
                 "settings": spec.settings(),
                 "config": cfg.to_dict(),
@@ -519,6 +530,16 @@ class _TrialRun:
         with contextlib.suppress(OSError):
             prev = (self.out / COMMAND_FILE).read_text(encoding="utf-8", errors="replace")
         atomic_write_text(self.out / COMMAND_FILE, prev + f"{now_iso()}  {line}\n")
+
+    def evaluate_untrained(self, model: Any, eval_env: Any) -> None:
+        """Evaluate the network before learning: evaluation_untrained.json and the curve's step 0."""
+        from drivefx_core.baselines import evaluate_untrained
+
+        t0 = time.perf_counter()
+        self.write_status(phase="evaluating untrained")
+        record = evaluate_untrained(model, self.out, self.spec.config, eval_env)
+        self.add_curve_row(0, Evaluation.from_dict(record), "untrained", 0.0)
+        self.write_status(untrained_eval_seconds=round(time.perf_counter() - t0, 3))
 
     # -- logs on resume
     def prepare_logs(self, resumed_from: int | None) -> None:
@@ -539,7 +560,7 @@ class _TrialRun:
             _write_csv(before, fields, rows)
         with contextlib.suppress(OSError):
             progress.unlink()
-        self.curve = [r for r in curve if r.get("kind") == "periodic" and _step_of(r, "timesteps") <= resumed_from]
+        self.curve = [r for r in curve if r.get("kind") in CURVE_KEPT and _step_of(r, "timesteps") <= resumed_from]
         if curve_fields:
             _write_csv(self.out / EVAL_CURVE_FILE, self.CURVE_FIELDS, self.curve)
 
@@ -577,6 +598,8 @@ class _TrialRun:
         set_random_seed(spec.seed)
         pk = policy_kwargs(spec.extractor, net_arch=cfg.net_arch(), device=cfg.ppo.device,
                            obs_shape=vec_env.observation_space.shape, **dict(spec.extractor_kwargs))
+        if cfg.policy.log_std_init != 0.0:  # SB3's default otherwise: keep its saved kwargs as they were
+            pk["log_std_init"] = cfg.policy.log_std_init
         model = PPO("CnnPolicy", vec_env, policy_kwargs=pk, seed=spec.seed, verbose=0, **cfg.ppo_kwargs())
         vec_env.seed(env_seed)  # PPO(seed=...) re-seeded the envs with seed + i
         return model, None, 0.0
@@ -634,7 +657,7 @@ class _TrialRun:
                 with loading_saved_model():
                     model = PPO.load(self.out / MODEL_FILE, device=cfg.ppo.device)
                 self.curve = _read_csv(self.out / EVAL_CURVE_FILE)[1]
-                self.curve = [r for r in self.curve if r.get("kind") == "periodic"]
+                self.curve = [r for r in self.curve if r.get("kind") in CURVE_KEPT]
                 train_seconds = float(self.status.get("train_seconds") or 0.0)
             else:
                 vec_env = make_vec_env(self.scenario, cfg.train.n_envs, seed=train_env_seed(spec.seed), **opts)
@@ -643,6 +666,8 @@ class _TrialRun:
                     self.note += (f" from checkpoint step {resumed_from:,}" if resumed_from
                                   else " from scratch (no readable checkpoint)")
                 self.prepare_logs(resumed_from)
+                if resumed_from is None:  # the step-0 network: the untrained baseline of this seed
+                    self.evaluate_untrained(model, eval_env)
                 Clock, AtomicCheckpoint, PeriodicEval = _callbacks()
                 self.clock = clock = Clock(before)
                 # what the speed options resolved to ("auto" is measured here, once):
@@ -654,6 +679,8 @@ class _TrialRun:
                     speed["implementation"] = implementation
                 speed["optimizer"] = {"requested": spec.extractor_kwargs.get("fused_adam", False),
                                       "fused_adam": fused}
+                if spec.speed_decision:  # "auto", decided once for the arm when it was planned
+                    speed["planned"] = dict(spec.speed_decision)
                 self.write_status(phase="training", resumed_from=resumed_from,
                                   timesteps=int(model.num_timesteps), speed=speed)
                 logger = configure(str(self.out), ["csv", "tensorboard"])
@@ -834,9 +861,18 @@ def make_trial_spec(
     command: Sequence[str] = (),
     progress: bool = False,
     description: str = "",
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    speed_decision: Mapping[str, Any] | None = None,
 ) -> TrialSpec:
-    """A :class:`TrialSpec` for ``extractor``/``seed`` from a resolved config."""
-    kwargs = config.extractor_kwargs(extractor, pretrained=pretrained)
+    """A :class:`TrialSpec` for ``extractor``/``seed`` from a resolved config.
+
+    ``extractor_kwargs`` (default: the config's for this extractor) are the arm's
+    with its ``"auto"`` speed options already made concrete at planning, and
+    ``speed_decision`` says how (see :class:`TrialSpec`).
+    """
+    if extractor_kwargs is None:
+        extractor_kwargs = config.extractor_kwargs(extractor, pretrained=pretrained)
+    kwargs = dict(extractor_kwargs)
     pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
     return TrialSpec(
         extractor=extractor,
@@ -849,6 +885,7 @@ def make_trial_spec(
         command=tuple(str(c) for c in command),
         progress=progress,
         description=description,
+        speed_decision=dict(speed_decision) if speed_decision else None,
     )
 
 
