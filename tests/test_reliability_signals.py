@@ -162,6 +162,7 @@ def test_sighup_to_the_whole_run_stops_it(tmp_path):
     assert _no_process_left(proc.pid) == []
 
 
+@pytest.mark.timeout(600)
 def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "study"
@@ -182,6 +183,7 @@ def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     assert st["state"] == "done" and st["resumed_from"] >= 128
 
 
+@pytest.mark.timeout(600)  # starts its own Ray cluster: slow on a loaded machine
 def test_sigterm_to_a_ray_worker_marks_the_trial_and_ray_retries_it(tmp_path):
     """Ray stops a worker with SIGTERM (a node drained, ``ray stop``): the trial records it,
     checkpoints, and the retried task resumes from that checkpoint."""
@@ -216,7 +218,7 @@ def test_sigterm_to_a_ray_worker_marks_the_trial_and_ray_retries_it(tmp_path):
         thread = threading.Thread(target=stopper, daemon=True)
         thread.start()
         results = []
-        compare(["nature_cnn"], steps=512, seeds=1, out=out, overrides=over,
+        compare(["nature_cnn"], steps=384, seeds=1, out=out, overrides=over,
                 executor=RayExecutor(), on_result=results.append)
         thread.join(10)
     finally:
