@@ -11,7 +11,8 @@ Folder of a study::
 
     <out>/study.json            settings, fingerprint, arms, seeds, trials, every command line
     <out>/summary.csv|.md       one row per extractor (arm): seeds done, return and survival
-                                mean with 95% t-interval over seeds, crash/off-road rates, time
+                                mean with a 95% stratified-bootstrap interval over seeds (the
+                                report's method; none below 3 seeds), crash/off-road rates, time
     <out>/<arm>/seed_<k>/       one trial folder each (see drivefx_core.trial)
 
 Rules for a rerun into an existing folder: finished trials are skipped, the others
@@ -46,7 +47,14 @@ from drivefx_core.config import (
     load_config,
     resolve_rollout,
 )
-from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
+from drivefx_core.errors import (
+    ConfigError,
+    DiskFullError,
+    DrivefxError,
+    did_you_mean,
+    disk_full_cause,
+    disk_full_message,
+)
 from drivefx_core.evaluation import Evaluation, env_options
 from drivefx_core.integrity import check_trial
 from drivefx_core.interrupt import stop_on_signals
@@ -58,6 +66,7 @@ from drivefx_core.provenance import (
     fingerprint,
     now_iso,
     pid_alive,
+    process_start,
     read_json,
     versions,
 )
@@ -240,7 +249,10 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
     try:
         import torch
 
-        with torch.no_grad(), loading_saved_model():
+        # with pretrained weights, load them for real: a corrupt file or one of another
+        # architecture is found here, not when each trial starts
+        weights = bool(kwargs.get("pretrained") or kwargs.get("weights"))
+        with torch.no_grad(), contextlib.nullcontext() if weights else loading_saved_model():
             DrivefxExtractor(obs_space, extractor=spec.name, **dict(kwargs))
     except DrivefxError:
         raise
@@ -414,8 +426,7 @@ def _check_existing_study(plan: StudyPlan) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"output folder {str(out)!r} is a file, not a folder; pass a folder path with --out.")
     lock = read_json(out / LOCK_FILE)
-    if lock and lock.get("pid") != os.getpid() and pid_alive(int(lock.get("pid", 0))) \
-            and lock.get("host") == _host():
+    if isinstance(lock, dict) and lock.get("pid") != os.getpid() and _lock_holder_alive(lock):
         raise ConfigError(
             f"study {str(out)!r} is being run by another drivefx process (pid {lock['pid']}); "
             "wait for it or stop it first."
@@ -492,6 +503,29 @@ def _recover_study_record(plan: StudyPlan) -> None:
     )
 
 
+def _lock_holder_alive(lock: Mapping[str, Any]) -> bool:
+    """The drivefx run that wrote ``lock`` still runs (same host, pid and start time).
+
+    A pid alone is not enough: after a crash or a reboot the system gives it to
+    another program, and the study would stay locked for no reason.
+    """
+    try:
+        pid = int(lock.get("pid", 0))
+    except (TypeError, ValueError):
+        return False
+    if lock.get("host") != _host() or not pid_alive(pid):
+        return False
+    started, now = lock.get("started"), process_start(pid)
+    if started is not None and now is not None:
+        return str(started) == now
+    try:  # a lock without a start time: at least the program must be Python (drivefx)
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            cmd = fh.read()
+    except OSError:
+        return True  # no /proc here: trust the pid
+    return b"python" in cmd or b"drivefx" in cmd
+
+
 def _host() -> str:
     import socket
 
@@ -547,7 +581,8 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
 @contextlib.contextmanager
 def _study_lock(out: Path):
     path = out / LOCK_FILE
-    atomic_write_json(path, {"pid": os.getpid(), "host": _host(), "since": now_iso()})
+    atomic_write_json(path, {"pid": os.getpid(), "host": _host(), "since": now_iso(),
+                             "started": process_start(os.getpid())})
     try:
         yield
     finally:
@@ -585,14 +620,23 @@ def run_study(
     process (:class:`drivefx_core.executors.pool.LocalPoolExecutor`).
     """
     executor = _executor(executor, jobs=plan.config.study.jobs, n_envs=plan.config.train.n_envs)
-    write_study_record(plan)
-    with stop_on_signals(), _study_lock(plan.out):
-        try:
-            executor.run(plan.specs, on_result)
-            _scripted_baselines(plan.out)
-        finally:
+    try:
+        write_study_record(plan)
+        with stop_on_signals(), _study_lock(plan.out):
+            try:
+                executor.run(plan.specs, on_result)
+                _scripted_baselines(plan.out)
+            except BaseException:
+                with contextlib.suppress(Exception):  # best effort: the first error is what counts
+                    summarize(plan.out).write()
+                raise
             summary = summarize(plan.out)
             summary.write()
+    except OSError as exc:
+        full = disk_full_cause(exc)
+        if full is None or isinstance(exc, DrivefxError):
+            raise
+        raise DiskFullError(full.errno, disk_full_message(full, f"study {plan.out}")) from None
     return summary
 
 
@@ -724,6 +768,29 @@ def mean_ci(values: Sequence[float]) -> tuple[float, tuple[float, float] | None]
     return m, (m - half, m + half)
 
 
+#: fewer seeds than this: no interval (2 seeds made a t-interval 12.7 standard errors wide)
+MIN_SEEDS_FOR_INTERVAL = 3
+
+
+def seed_interval(values: Sequence[float]) -> tuple[float, tuple[float, float] | None]:
+    """Mean over seeds and its 95% interval, by the report's method (one method for both).
+
+    The percentile stratified bootstrap over seeds of ``drivefx_core.report.stats``
+    (rliable, same resamples and random seed): the interval stays within the seeds'
+    values, so survival is never negative. ``None`` with fewer than
+    :data:`MIN_SEEDS_FOR_INTERVAL` seeds.
+    """
+    if not values:
+        return math.nan, None
+    m = float(statistics.fmean(values))
+    if len(values) < MIN_SEEDS_FOR_INTERVAL:
+        return m, None
+    from drivefx_core.report.stats import aggregate  # scipy/arch load only here
+
+    est = aggregate({"arm": dict(enumerate(values))})["arm"].estimates["mean"]
+    return m, est.ci
+
+
 @dataclass
 class SummaryRow:
     label: str
@@ -814,8 +881,8 @@ class Summary:
             out.append([
                 r.label,
                 f"{r.seeds_done}/{r.seeds_total}",
-                _fmt_ci(r.return_mean, r.return_ci, 2),
-                _fmt_ci(r.survival_s_mean, r.survival_s_ci, 1),
+                _fmt_ci(r.return_mean, r.return_ci, 2, r.seeds_done),
+                _fmt_ci(r.survival_s_mean, r.survival_s_ci, 1, r.seeds_done),
                 _pct(r.crash_rate),
                 _pct(r.off_road_rate),
                 "n/a" if math.isnan(r.train_time_s_mean) else _duration(r.train_time_s_mean),
@@ -831,8 +898,9 @@ class Summary:
             f"# Study summary: {self.scenario}, {self.steps:,} steps",
             "",
             f"Mean over seeds of each trial's evaluation ({self.episodes} episodes, deterministic "
-            "actions, fixed evaluation seeds); 95% CI is a Student t-interval over seeds "
-            "(n/a with one seed). Baseline rows (same races): each arm's network before training "
+            "actions, fixed evaluation seeds); 95% CI: percentile stratified bootstrap over seeds "
+            f"(rliable, as in the report), given from {MIN_SEEDS_FOR_INTERVAL} seeds on: fewer are "
+            "too few for an interval. Baseline rows (same races): each arm's network before training "
             "(untrained, one per seed), uniform random steering (one random stream per seed) and a "
             "scripted lane keeper on the true state (deterministic: one run). Survival vs untrained: "
             "ratio of mean survival, and trained minus untrained paired by seed with a 95% bootstrap CI.",
@@ -876,11 +944,11 @@ def _ci(ci: tuple[float, float] | None, i: int) -> str:
     return "n/a" if ci is None else repr(float(ci[i]))
 
 
-def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int) -> str:
+def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int, n: int | None = None) -> str:
     if math.isnan(m):
         return "n/a"
     if ci is None:
-        return f"{m:.{nd}f} (CI n/a)"
+        return f"{m:.{nd}f} (n={n}: too few seeds for an interval)" if n else f"{m:.{nd}f} (CI n/a)"
     return f"{m:.{nd}f} [{ci[0]:.{nd}f}, {ci[1]:.{nd}f}]"
 
 
@@ -950,8 +1018,8 @@ def summarize(out: str | os.PathLike) -> Summary:
 def _summary_row(label: str, extractor: str, pretrained: bool, per_seed: dict[int, dict[str, float]],
                  total: int, kind: str = "arm") -> SummaryRow:
     vals = list(per_seed.values())
-    r_mean, r_ci = mean_ci([v["mean_return"] for v in vals])
-    s_mean, s_ci = mean_ci([v["mean_survival_s"] for v in vals])
+    r_mean, r_ci = seed_interval([v["mean_return"] for v in vals])  # the report's method
+    s_mean, s_ci = seed_interval([v["mean_survival_s"] for v in vals])
     return SummaryRow(
         label=label, extractor=extractor, pretrained=pretrained, seeds_done=len(vals), seeds_total=total,
         return_mean=r_mean, return_ci=r_ci, survival_s_mean=s_mean, survival_s_ci=s_ci,
@@ -1051,6 +1119,7 @@ __all__ = [
     "evaluate_run",
     "mean_ci",
     "plan_study",
+    "seed_interval",
     "plan_train",
     "run_study",
     "summarize",
