@@ -17,9 +17,23 @@ from tests.conftest import assert_one_line_error, run_cli
 
 
 def _fake_imagenet_resnet18(seed: int = 1) -> dict[str, torch.Tensor]:
-    """A full torchvision resnet18 state dict (3-channel conv1, fc head), like the real file."""
+    """A full torchvision resnet18 state dict (3-channel conv1, fc head), like the real file.
+
+    Its BatchNorm tensors are random too: a fresh resnet18 has weight 1, bias 0, mean 0 and
+    var 1 everywhere, so comparing those with a freshly built backbone would prove nothing.
+    """
     torch.manual_seed(seed)
-    return torchvision.models.resnet18().state_dict()
+    state = torchvision.models.resnet18().state_dict()
+    for key, value in state.items():
+        if key.endswith(("bn1.weight", "bn2.weight", "running_var", "downsample.1.weight")):
+            state[key] = torch.rand_like(value) + 0.5
+        elif key.endswith(("bn1.bias", "bn2.bias", "running_mean", "downsample.1.bias")):
+            state[key] = torch.randn_like(value)
+    return state
+
+
+def _bn_keys(state) -> list[str]:
+    return [k for k in state if ".bn" in k or k.startswith("bn1.") or "downsample.1." in k]
 
 
 def _env():
@@ -40,12 +54,35 @@ def test_pretrained_weights_survive_ppo_construction(tmp_path, fmt):
     backbone = model.policy.features_extractor.backbone.state_dict()
     # first conv: RGB kernels summed for the grey input
     assert torch.allclose(backbone["conv1.weight"], state["conv1.weight"].sum(1, keepdim=True))
-    for key in ("layer1.0.conv1.weight", "layer4.1.bn2.weight", "layer3.0.downsample.0.weight"):
+    for key in ("layer1.0.conv1.weight", "layer3.0.downsample.0.weight"):
+        assert torch.equal(backbone[key], state[key]), key
+    # every BatchNorm tensor (affine weights and running statistics) is the file's
+    bn = [k for k in _bn_keys(state) if not k.endswith("num_batches_tracked")]
+    assert len(bn) == 4 * 20  # resnet18: 20 BatchNorms
+    fresh = torchvision.models.resnet18().state_dict()  # what a backbone that ignored the file has
+    for key in bn:
+        assert not torch.equal(state[key], fresh[key]), key
         assert torch.equal(backbone[key], state[key]), key
     # ortho_init still ran on everything that is not pretrained
     proj = model.policy.features_extractor.projection[0].weight
     w = proj @ proj.T if proj.shape[0] <= proj.shape[1] else proj.T @ proj
     assert torch.allclose(w / w.diagonal().mean(), torch.eye(w.shape[0]), atol=1e-4)
+
+
+def test_group_norm_keeps_the_pretrained_affine_weights(tmp_path):
+    """norm='group' turns each BatchNorm into a GroupNorm with the file's weight and bias."""
+    state = _fake_imagenet_resnet18()
+    path = tmp_path / "resnet18.pth"
+    torch.save(state, path)
+    ext = build_extractor("resnet18", weights=str(path), norm="group", features_dim=32)
+    backbone = dict(ext.backbone.named_modules())
+    affine = [k for k in _bn_keys(state) if k.endswith(".weight")]
+    assert len(affine) == 20
+    for key in affine:
+        module = backbone[key[: -len(".weight")]]
+        assert isinstance(module, torch.nn.GroupNorm), key
+        assert torch.equal(module.weight, state[key]), key
+        assert torch.equal(module.bias, state[key[: -len("weight")] + "bias"]), key
 
 
 def test_torchvision_cache_file_is_used(tmp_path, monkeypatch):
