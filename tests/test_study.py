@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import re
 import signal
 import statistics
 import subprocess
@@ -165,6 +166,29 @@ def test_rerun_with_other_settings_is_refused_and_extension_allowed(study):
     pending = sorted((s.label, s.seed) for s in plan.pending)
     assert pending == [("impala_cnn", 0), ("impala_cnn", 1), ("impala_cnn", 2),
                        ("nature_cnn", 2), ("sam_msnet", 2)]
+
+
+def test_a_trial_with_another_fingerprint_in_a_matching_study_is_refused(study, tmp_path):
+    """study.json matches, but one trial folder holds other settings: refused, nothing touched."""
+    import shutil
+
+    out, _ = study
+    copy = tmp_path / "study"
+    shutil.copytree(out, copy)
+    odd = copy / "sam_msnet" / "seed_1"
+    cfg = json.loads((odd / "config.json").read_text())
+    cfg["fingerprint"] = "0" * len(cfg["fingerprint"])
+    cfg["settings"]["config"]["ppo"]["learning_rate"] = 0.01
+    (odd / "config.json").write_text(json.dumps(cfg))
+    before = {p: p.stat().st_mtime_ns for p in copy.rglob("*") if p.is_file()}
+    needle = "already holds a trial with other settings (config.ppo.learning_rate: 0.01 -> 0.0003)"
+    with pytest.raises(ConfigError, match=re.escape(needle)) as err:
+        compare(EXTRACTORS, steps=STEPS, seeds=2, scenario="paper", out=copy, overrides=_overrides())
+    assert str(odd) in str(err.value)
+    line = _refused(["compare", *EXTRACTORS, "--steps", str(STEPS), "--seeds", "2", "--scenario", "paper",
+                     "--out", str(copy), "--no-progress", *_set_args()], needle)
+    assert "sam_msnet/seed_1" in line
+    assert {p: p.stat().st_mtime_ns for p in copy.rglob("*") if p.is_file()} == before
 
 
 def test_evaluate_command_reproduces_the_final_evaluation(study, tmp_path):
