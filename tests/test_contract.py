@@ -16,12 +16,14 @@ from drivefx_core.testing import check_extractor
 NAMES = get_registry().names()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NAMES)
 def test_contract(name):
     report = check_extractor(name)
     assert len(report.passed) == 3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["resnet18", "mobilenet_v3_small", "squeezenet1_1"])
 def test_contract_with_pretrained_weights(name, tmp_path):
     torch.manual_seed(0)

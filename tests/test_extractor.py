@@ -92,6 +92,7 @@ def test_batchnorm_train_and_group_modes():
     assert any(isinstance(m, nn.GroupNorm) for m in grouped.modules())
 
 
+@pytest.mark.slow
 def test_plain_sb3_ppo_with_policy_kwargs():
     env = FakeImageEnv(action_dim=1, screen_height=96, screen_width=96, n_channels=1,
                        discrete=False, channel_first=True)

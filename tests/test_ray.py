@@ -38,6 +38,8 @@ from drivefx_core.executors.ray_executor import (
 from drivefx_core.study import compare, plan_study
 from drivefx_core.trial import checkpoints
 
+pytestmark = pytest.mark.slow  # trains PPO for real
+
 STEPS = 128
 
 

@@ -23,6 +23,8 @@ from PIL import Image
 from drivefx_core.study import compare
 from tests.test_study import EXTRACTORS, STEPS, _overrides, _set_args
 
+pytestmark = pytest.mark.slow  # trains PPO for real
+
 # the tiny-but-real settings of the study tests
 SEEDS = (0, 1)
 

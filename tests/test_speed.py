@@ -290,6 +290,7 @@ def _ppo(**speed):
                policy_kwargs=policy_kwargs("nature_cnn", features_dim=64, **speed))
 
 
+@pytest.mark.slow
 def test_ppo_with_channels_last_and_bf16_saves_and_loads(tmp_path):
     from stable_baselines3 import PPO
 
@@ -353,6 +354,7 @@ def test_fused_adam_auto_measures_once_then_uses_the_cache(cache_dir):
     assert speed_mod.policy_speed_kwargs(explicit)["fused_adam"] is True
 
 
+@pytest.mark.slow
 def test_bf16_channels_last_learns_what_fp32_learns():
     """PPO + nature_cnn reaches the same accuracy on the bar task in fp32 and with every
     speed option that changes numerics (bf16 + channels_last + fused Adam)."""

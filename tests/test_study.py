@@ -25,6 +25,8 @@ from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.study import compare, mean_ci, plan_study, summarize, t95, write_study_record
 from drivefx_core.trial import is_done
 
+pytestmark = pytest.mark.slow  # trains PPO for real
+
 REPO = Path(__file__).resolve().parents[1]
 
 # tiny but real: every key below is an ordinary --set key

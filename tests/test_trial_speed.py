@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from drivefx_core.study import train
 from tests.test_study import STEPS, _overrides
+
+pytestmark = pytest.mark.slow  # trains PPO for real
 
 
 def test_trial_records_resolved_speed_settings(tmp_path):
