@@ -35,16 +35,21 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from drivefx_core.baselines import LABELS as SCRIPTED_LABELS
+from drivefx_core.baselines import UNTRAINED_FILE, paired_improvement, read_baselines
 from drivefx_core.config import (
     PAPER_EXTRACTORS,
     Config,
+    check_device,
     check_trial_seed,
     fingerprint_settings,
     load_config,
     resolve_rollout,
 )
 from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
-from drivefx_core.evaluation import env_options
+from drivefx_core.evaluation import Evaluation, env_options
+from drivefx_core.integrity import check_trial
+from drivefx_core.interrupt import stop_on_signals
 from drivefx_core.provenance import (
     atomic_write_json,
     atomic_write_text,
@@ -56,6 +61,7 @@ from drivefx_core.provenance import (
     read_json,
     versions,
 )
+from drivefx_core.speed import resolve_auto_options
 from drivefx_core.trial import (
     TrialResult,
     TrialSpec,
@@ -114,6 +120,8 @@ class Arm:
     extractor: str
     pretrained: bool
     folder: str
+    #: how the arm's "auto" speed options were made concrete (None: none was "auto")
+    speed_decision: dict[str, Any] | None = None
 
 
 @dataclass
@@ -126,6 +134,8 @@ class StudyPlan:
     notices: list[str] = field(default_factory=list)
     settings: dict[str, Any] = field(default_factory=dict)
     command: list[str] = field(default_factory=list)
+    repairs: list[str] = field(default_factory=list)  # one line per file a rerun repaired
+    recovered: dict[str, Any] = field(default_factory=dict)  # study.json rebuilt from trial folders
 
     @property
     def pending(self) -> list[TrialSpec]:
@@ -154,6 +164,13 @@ def build_config(
         merged = deep_merge(base, normalise_overrides(overrides)) if overrides else base
         return load_config(None, sets, merged, flags)
     return load_config(path, sets, overrides, flags)
+
+
+def check_out_arg(out: str | os.PathLike | None, what: str = "--out") -> None:
+    """An empty ``--out ''`` would write into the current folder: refuse it."""
+    if out is not None and not str(out).strip():
+        raise ConfigError(f"{what} is empty; pass a folder path (e.g. {what} studies/demo) or leave "
+                          f"{what} out for the default folder.")
 
 
 def _positive_int(value: Any, what: str) -> int | None:
@@ -214,7 +231,10 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
 
     spec = get_registry().get(name)
     _check_option_names(spec.name, kwargs)
-    policy_kwargs(spec.name, net_arch=config.net_arch(), **dict(kwargs))
+    checked = dict(kwargs)
+    if checked.get("fused_adam") == "auto":  # a valid value; measured once at planning, not here
+        checked["fused_adam"] = False
+    policy_kwargs(spec.name, net_arch=config.net_arch(), **checked)
     if kwargs.get("pretrained") or kwargs.get("weights"):
         locate_weights(spec, kwargs.get("weights"))
     try:
@@ -266,8 +286,10 @@ def plan_study(
     pretrained: bool | None = None,
     command: Sequence[str] | None = None,
     progress: bool = False,
+    jobs: int | None = None,
 ) -> StudyPlan:
     """Validate everything and list the trials; nothing trains. Raises ``DrivefxError``."""
+    check_out_arg(out)
     _positive_int(steps, "--steps")
     _positive_int(seeds, "--seeds")
     if extractors is not None and isinstance(extractors, str):
@@ -278,6 +300,7 @@ def plan_study(
         "env.scenario": scenario,
         "study.extractors": list(extractors) if extractors else None,
         "study.pretrained": pretrained,
+        "study.jobs": jobs,
     }
     cfg = build_config(config, sets=sets, overrides=overrides, flags=flags)
     from drivefx_core.scenarios import get_scenario
@@ -301,8 +324,13 @@ def plan_study(
                     f"extractors.{n}: unknown extractor {n!r}.{did_you_mean(n, registry.names())}"
                 ) from None
     obs_space = _observation_space(cfg)
+    if out is None:
+        out = default_study_dir(cfg)
+    out_p = Path(out).expanduser()
+    recorded = _recorded_speed_decisions(out_p)
     arms: list[Arm] = []
     pre_args: dict[str, bool | None] = {}
+    arm_kwargs: dict[str, dict[str, Any]] = {}
     for name in names:
         want = cfg.study.pretrained
         has = registry.get(name).pretrained is not None
@@ -314,12 +342,12 @@ def plan_study(
         kwargs = cfg.extractor_kwargs(name, pretrained=pre_arg)
         validate_extractor(name, kwargs, cfg, obs_space)
         pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
-        arms.append(Arm(arm_label(name, pre), name, pre, arm_folder(name, pre)))
+        label = arm_label(name, pre)
+        kwargs, decision = _concrete_speed(name, label, kwargs, cfg, obs_space, recorded.get(label), out_p)
+        arms.append(Arm(label, name, pre, arm_folder(name, pre), decision))
         pre_args[name] = pre_arg
+        arm_kwargs[name] = kwargs
     seed_list = [check_trial_seed(cfg.study.first_seed + i) for i in range(cfg.study.seeds)]
-    if out is None:
-        out = default_study_dir(cfg)
-    out_p = Path(out).expanduser()
     argv = list(command) if command is not None else command_line()
     specs: list[TrialSpec] = []
     total = len(arms) * len(seed_list)
@@ -331,12 +359,54 @@ def plan_study(
                     pretrained=pre_args[a.extractor],
                     notices=notices, command=argv, progress=progress,
                     description=f"[{len(specs) + 1}/{total}] {a.label} seed {s}",
+                    extractor_kwargs=arm_kwargs[a.extractor], speed_decision=a.speed_decision,
                 )
             )
     plan = StudyPlan(out_p, cfg, arms, seed_list, specs, notices, study_settings(cfg), argv)
     _check_existing_study(plan)
     check_out_dir(out_p)
     return plan
+
+
+def _recorded_speed_decisions(out: Path) -> dict[str, dict[str, Any]]:
+    """The per-arm speed decisions an existing study.json holds (label -> decision)."""
+    old = read_json(out / STUDY_FILE) if out.is_dir() else None
+    if not isinstance(old, dict):
+        return {}
+    return {a["label"]: a["speed_decision"] for a in old.get("arms", [])
+            if isinstance(a, dict) and a.get("speed_decision") and "label" in a}
+
+
+def _concrete_speed(
+    name: str,
+    label: str,
+    kwargs: dict[str, Any],
+    cfg: Config,
+    obs_space: Any,
+    recorded: Mapping[str, Any] | None,
+    where: Path,
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """An arm's kwargs with "auto" speed options decided once, for every seed of the arm.
+
+    A study that already decided for this arm on another machine (or another
+    torch, thread count...) and now decides differently is refused, like any
+    other change of settings: its finished seeds ran with the recorded values.
+    """
+    concrete, decision = resolve_auto_options(
+        name, kwargs, tuple(obs_space.shape), cfg.ppo.device,
+        torch_threads=cfg.train.torch_threads, recorded=recorded,
+    )
+    if decision and recorded and recorded.get("request") == decision["request"] \
+            and recorded.get("concrete") != decision["concrete"]:
+        was, now = recorded["concrete"], decision["concrete"]
+        changes = ", ".join(f"{k}: {was.get(k)!r} -> {now.get(k)!r}" for k in now if was.get(k) != now.get(k))
+        pinned = " ".join(f"--set extractor.{k}={str(v).lower() if isinstance(v, bool) else v}"
+                          for k, v in was.items())
+        raise ConfigError(
+            f"{str(where)!r}: the 'auto' speed options of {label} now resolve differently ({changes}) "
+            f"than when its trials ran; to resume, pin them with {pinned}, or use another --out folder."
+        )
+    return concrete, decision
 
 
 def _check_existing_study(plan: StudyPlan) -> None:
@@ -351,9 +421,11 @@ def _check_existing_study(plan: StudyPlan) -> None:
             "wait for it or stop it first."
         )
     old = read_json(out / STUDY_FILE)
-    if old is None:
-        if (out / STUDY_FILE).exists():
-            raise ConfigError(f"{str(out / STUDY_FILE)!r} is unreadable; use another --out folder.")
+    if old is not None and not isinstance(old, dict):
+        old = None
+    if old is None and ((out / STUDY_FILE).exists() or any(out.glob("*/seed_*/status.json"))):
+        _recover_study_record(plan)  # damaged or deleted: the trial folders say what it held
+    elif old is None:
         if (out / "config.json").exists():
             raise ConfigError(
                 f"{str(out)!r} is a trial folder (drivefx train); give the study its own --out folder."
@@ -372,6 +444,52 @@ def _check_existing_study(plan: StudyPlan) -> None:
         )
     for spec in plan.specs:
         check_trial_folder(spec)
+        damage = check_trial(spec.out)
+        if damage.damaged:
+            plan.repairs.append(
+                f"{spec.label} seed {spec.seed}: {damage.describe()}; this run will {damage.plan_text()}."
+            )
+
+
+def _recover_study_record(plan: StudyPlan) -> None:
+    """``study.json`` is unreadable: rebuild it from the trial folders when they agree with
+    the requested settings (the damaged file goes to ``damaged/``); else one-line error."""
+    out = plan.out
+    want = fingerprint(fingerprint_settings(plan.config))
+    planned = {str(Path(s.out).relative_to(out)) for s in plan.specs}
+    arms: dict[str, dict[str, Any]] = {}
+    trials: list[dict[str, Any]] = []
+    for cfg_path in sorted(out.glob("*/seed_*/config.json")):
+        meta = read_json(cfg_path)
+        folder = str(cfg_path.parent.relative_to(out))
+        if not isinstance(meta, dict) or "settings" not in meta:
+            continue  # a damaged trial config: check_trial_folder judges the planned ones
+        kwargs = plan.config.extractor_kwargs(meta.get("extractor", ""),
+                                              pretrained=True if meta.get("pretrained") else None)
+        same = fingerprint(meta["settings"].get("config")) == want and (
+            folder in planned or fingerprint(dict(meta.get("extractor_kwargs", {}))) == fingerprint(kwargs))
+        if not same:
+            diffs = diff_keys(meta["settings"].get("config", {}), fingerprint_settings(plan.config))
+            what = "; ".join(diffs[:2]) or "extractor options differ"
+            raise ConfigError(
+                f"{str(out / STUDY_FILE)!r} is {'unreadable' if (out / STUDY_FILE).exists() else 'missing'} "
+                f"and trial {folder} was made with other "
+                f"settings ({what}): rerun with its settings to rebuild study.json, or use another "
+                "--out folder."
+            )
+        label = meta.get("label") or meta.get("extractor")
+        arms.setdefault(label, {"label": label, "extractor": meta.get("extractor"),
+                                "pretrained": bool(meta.get("pretrained")),
+                                "folder": str(Path(folder).parent)})
+        trials.append({"label": label, "extractor": meta.get("extractor"), "seed": meta.get("seed"),
+                       "folder": folder, "fingerprint": meta.get("fingerprint")})
+    plan.recovered = {"arms": list(arms.values()), "trials": trials,
+                      "seeds": sorted({t["seed"] for t in trials})}
+    why = "unreadable" if (out / STUDY_FILE).exists() else "missing"
+    plan.repairs.append(
+        f"{STUDY_FILE} is {why}: rebuilt from the {len(trials)} trial folder(s) that match these "
+        f"settings (the damaged file is kept in {out / 'damaged'})."
+    )
 
 
 def _host() -> str:
@@ -386,10 +504,18 @@ def _host() -> str:
 def write_study_record(plan: StudyPlan) -> dict[str, Any]:
     """Create or extend ``study.json`` (arms, seeds and trials are the union over runs)."""
     path = plan.out / STUDY_FILE
-    old = read_json(path) or {}
+    old = read_json(path)
+    if not isinstance(old, dict):
+        if path.exists():  # damaged (plan_study checked the trial folders): keep it aside
+            from drivefx_core.integrity import move_aside
+
+            move_aside(plan.out, STUDY_FILE)
+        old = plan.recovered
     arms = {a["label"]: a for a in old.get("arms", [])}
     for a in plan.arms:
-        arms.setdefault(a.label, asdict(a))
+        rec = arms.setdefault(a.label, asdict(a))
+        if a.speed_decision and not rec.get("speed_decision"):
+            rec["speed_decision"] = a.speed_decision
     trials = {(t["label"], t["seed"]): t for t in old.get("trials", [])}
     for s in plan.specs:
         trials.setdefault(
@@ -431,12 +557,21 @@ def _study_lock(out: Path):
                 path.unlink()
 
 
-def _executor(executor: Executor | str | None, progress: bool = False) -> Executor:
+def _executor(executor: Executor | str | None, progress: bool = False, jobs: int = 1,
+              n_envs: int = 1) -> Executor:
+    """The executor to use; the local one runs ``study.jobs`` trials at once (0 = auto)."""
     if isinstance(executor, str):
         from drivefx_core.executors import make_executor
 
-        return make_executor(executor, progress=progress)
-    return executor or LocalExecutor()
+        executor = make_executor(executor, progress=progress)
+    executor = executor or LocalExecutor()
+    if type(executor) is LocalExecutor and jobs != 1:
+        from drivefx_core.executors.pool import LocalPoolExecutor, resolve_jobs
+
+        n = resolve_jobs("auto" if jobs == 0 else jobs, n_envs)
+        if n > 1:
+            return LocalPoolExecutor(n)
+    return executor
 
 
 def run_study(
@@ -444,16 +579,33 @@ def run_study(
     executor: Executor | str | None = None,
     on_result: Callable[[TrialResult], None] | None = None,
 ) -> Summary:
-    """Run the plan's unfinished trials with ``executor`` and write the summary files."""
-    executor = _executor(executor)
+    """Run the plan's unfinished trials with ``executor`` and write the summary files.
+
+    The local executor (the default) runs ``study.jobs`` trials at once, each in its own
+    process (:class:`drivefx_core.executors.pool.LocalPoolExecutor`).
+    """
+    executor = _executor(executor, jobs=plan.config.study.jobs, n_envs=plan.config.train.n_envs)
     write_study_record(plan)
-    with _study_lock(plan.out):
+    with stop_on_signals(), _study_lock(plan.out):
         try:
             executor.run(plan.specs, on_result)
+            _scripted_baselines(plan.out)
         finally:
             summary = summarize(plan.out)
             summary.write()
     return summary
+
+
+def _scripted_baselines(out: Path) -> None:
+    """Random-steering and lane-keeper rows (cached in baselines.json); a failure only warns."""
+    from drivefx_core.baselines import ensure_baselines
+
+    try:
+        ensure_baselines(out)
+    except Exception as exc:  # a baseline must never cost a finished study its summary
+        import warnings
+
+        warnings.warn(f"no scripted baselines for {out}: {type(exc).__name__}: {exc}", stacklevel=2)
 
 
 def compare(
@@ -471,6 +623,7 @@ def compare(
     progress: bool = False,
     on_result: Callable[[TrialResult], None] | None = None,
     command: Sequence[str] | None = None,
+    jobs: int | None = None,
 ) -> Summary:
     """Train and evaluate every (extractor, seed) and summarise them; resumable.
 
@@ -485,13 +638,16 @@ def compare(
     :param pretrained: pretrained variants where weights exist (the paper's Fig. 7).
     :param executor: an :class:`Executor`, or ``"local"`` (default) / ``"ray"``
         (:mod:`drivefx_core.executors`; docs/scaling.md).
+    :param jobs: local executor: trials at once, each in its own process (``study.jobs``; 0 = auto).
     """
     executor = _executor(executor, progress)  # before planning: a missing Ray fails fast
     plan = plan_study(
         extractors, steps=steps, seeds=seeds, scenario=scenario, out=out, config=config,
         sets=sets, overrides=overrides, pretrained=pretrained,
-        command=command, progress=progress,
+        command=command, progress=progress, jobs=jobs,
     )
+    if isinstance(executor, LocalExecutor):  # trials run here (a Ray worker checks its own)
+        check_device(plan.config.ppo.device)
     return run_study(plan, executor, on_result)
 
 
@@ -509,6 +665,7 @@ def plan_train(
     progress: bool = False,
 ) -> TrialSpec:
     """Validate a single trial (``drivefx train``) and return its spec; nothing trains."""
+    check_out_arg(out)
     _positive_int(steps, "--steps")
     seed = check_trial_seed(0 if seed is None else seed)
     cfg = build_config(config, sets=sets, overrides=overrides,
@@ -517,16 +674,23 @@ def plan_train(
     from drivefx_core.scenarios import get_scenario
 
     cfg.env.scenario = get_scenario(cfg.env.scenario).name
+    check_device(cfg.ppo.device)  # trains here: a missing GPU is an error, not a CPU run
     cfg, notices = resolve_rollout(cfg)
     name = get_registry().get(extractor).name
     kwargs = cfg.extractor_kwargs(name)
-    validate_extractor(name, kwargs, cfg, _observation_space(cfg))
+    obs_space = _observation_space(cfg)
+    validate_extractor(name, kwargs, cfg, obs_space)
     pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
     if out is None:
         out = Path("runs") / f"{arm_folder(name, pre)}_seed{seed}"
+    out = Path(out).expanduser()
+    old = read_json(out / "config.json") if out.is_dir() else None
+    recorded = old.get("speed_decision") if isinstance(old, dict) else None
+    kwargs, decision = _concrete_speed(name, arm_label(name, pre), kwargs, cfg, obs_space, recorded, out)
     spec = make_trial_spec(
-        name, seed, Path(out).expanduser(), cfg, notices=notices,
+        name, seed, out, cfg, notices=notices,
         command=list(command) if command is not None else command_line(), progress=progress,
+        extractor_kwargs=kwargs, speed_decision=decision,
     )
     check_trial_folder(spec)
     check_out_dir(spec.out, what="trial folder")
@@ -575,6 +739,9 @@ class SummaryRow:
     off_road_rate: float
     train_time_s_mean: float
     per_seed: dict[int, dict[str, float]] = field(default_factory=dict)
+    kind: str = "arm"  # arm | baseline (untrained network, random steering, lane keeper)
+    #: arms: survival trained minus untrained, paired by seed (baselines.paired_improvement)
+    vs_untrained: dict[str, Any] | None = None
 
 
 @dataclass
@@ -585,8 +752,9 @@ class Summary:
     scenario: str
     steps: int
     episodes: int
-    rows: list[SummaryRow]
+    rows: list[SummaryRow]  # the arms
     missing: list[dict[str, Any]]  # trials not done: label, seed, state, error, folder
+    baselines: list[SummaryRow] = field(default_factory=list)  # drivefx_core.baselines
 
     def row(self, label: str) -> SummaryRow:
         for r in self.rows:
@@ -599,12 +767,15 @@ class Summary:
         "return_mean", "return_ci95_low", "return_ci95_high",
         "survival_s_mean", "survival_s_ci95_low", "survival_s_ci95_high",
         "crash_rate", "off_road_rate", "train_time_s_mean", "not_done",
+        "kind", "survival_vs_untrained_ratio", "survival_vs_untrained_diff_s",
+        "survival_vs_untrained_diff_ci95_low", "survival_vs_untrained_diff_ci95_high",
     )
 
     def csv_rows(self) -> list[dict[str, Any]]:
         out = []
-        for r in self.rows:
+        for r in [*self.rows, *self.baselines]:
             missing = [f"seed {m['seed']}: {m['state']}" for m in self.missing if m["label"] == r.label]
+            vs = r.vs_untrained or {}
             out.append({
                 "extractor": r.label,
                 "base_extractor": r.extractor,
@@ -621,6 +792,11 @@ class Summary:
                 "off_road_rate": _num(r.off_road_rate),
                 "train_time_s_mean": _num(r.train_time_s_mean),
                 "not_done": "; ".join(missing),
+                "kind": r.kind,
+                "survival_vs_untrained_ratio": _num(vs.get("ratio")),
+                "survival_vs_untrained_diff_s": _num(vs.get("difference")),
+                "survival_vs_untrained_diff_ci95_low": _ci(vs.get("ci95"), 0),
+                "survival_vs_untrained_diff_ci95_high": _ci(vs.get("ci95"), 1),
             })
         return out
 
@@ -632,9 +808,9 @@ class Summary:
         return buf.getvalue()
 
     def table_rows(self) -> list[list[str]]:
-        """Display cells: extractor, seeds, return, survival, crash, off-road, train time."""
+        """Display cells: extractor, seeds, return, survival, crash, off-road, train time, vs untrained."""
         out = []
-        for r in self.rows:
+        for r in [*self.rows, *self.baselines]:
             out.append([
                 r.label,
                 f"{r.seeds_done}/{r.seeds_total}",
@@ -643,11 +819,12 @@ class Summary:
                 _pct(r.crash_rate),
                 _pct(r.off_road_rate),
                 "n/a" if math.isnan(r.train_time_s_mean) else _duration(r.train_time_s_mean),
+                _fmt_vs(r.vs_untrained) if r.kind == "arm" else "baseline",
             ])
         return out
 
     HEADERS = ("extractor", "seeds done", "return (95% CI)", "survival s (95% CI)",
-               "crash rate", "off-road rate", "train time")
+               "crash rate", "off-road rate", "train time", "survival vs untrained")
 
     def to_markdown(self) -> str:
         lines = [
@@ -655,7 +832,10 @@ class Summary:
             "",
             f"Mean over seeds of each trial's evaluation ({self.episodes} episodes, deterministic "
             "actions, fixed evaluation seeds); 95% CI is a Student t-interval over seeds "
-            "(n/a with one seed).",
+            "(n/a with one seed). Baseline rows (same races): each arm's network before training "
+            "(untrained, one per seed), uniform random steering (one random stream per seed) and a "
+            "scripted lane keeper on the true state (deterministic: one run). Survival vs untrained: "
+            "ratio of mean survival, and trained minus untrained paired by seed with a 95% bootstrap CI.",
             "",
             "| " + " | ".join(self.HEADERS) + " |",
             "|" + "|".join("---" for _ in self.HEADERS) + "|",
@@ -704,6 +884,15 @@ def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int) -> str:
     return f"{m:.{nd}f} [{ci[0]:.{nd}f}, {ci[1]:.{nd}f}]"
 
 
+def _fmt_vs(vs: dict[str, Any] | None) -> str:
+    if not vs or vs.get("difference") is None:
+        return "n/a"
+    ratio = "n/a" if vs.get("ratio") is None else f"x{vs['ratio']:.1f}"
+    ci = vs.get("ci95")
+    diff = f"{vs['difference']:+.1f} s" + (f" [{ci[0]:+.1f}, {ci[1]:+.1f}]" if ci else "")
+    return f"{ratio} ({diff})"
+
+
 def _pct(x: float) -> str:
     return "n/a" if math.isnan(x) else f"{100 * x:.0f}%"
 
@@ -723,6 +912,7 @@ def summarize(out: str | os.PathLike) -> Summary:
     if study is None:
         raise ConfigError(f"{str(out)!r} is not a study folder (no readable study.json).")
     rows: list[SummaryRow] = []
+    baselines: list[SummaryRow] = []
     missing: list[dict[str, Any]] = []
     for arm in study.get("arms", []):
         label = arm["label"]
@@ -736,23 +926,50 @@ def summarize(out: str | os.PathLike) -> Summary:
             else:
                 missing.append({"label": label, "seed": t["seed"], "state": res.state,
                                 "error": res.error, "folder": t["folder"]})
-        vals = list(per_seed.values())
-        r_mean, r_ci = mean_ci([v["mean_return"] for v in vals])
-        s_mean, s_ci = mean_ci([v["mean_survival_s"] for v in vals])
-        rows.append(SummaryRow(
-            label=label, extractor=arm["extractor"], pretrained=bool(arm.get("pretrained")),
-            seeds_done=len(vals), seeds_total=len(trials),
-            return_mean=r_mean, return_ci=r_ci, survival_s_mean=s_mean, survival_s_ci=s_ci,
-            crash_rate=mean_ci([v["crash_rate"] for v in vals])[0],
-            off_road_rate=mean_ci([v["off_road_rate"] for v in vals])[0],
-            train_time_s_mean=mean_ci([v["train_seconds"] for v in vals])[0],
-            per_seed=per_seed,
-        ))
+        row = _summary_row(label, arm["extractor"], bool(arm.get("pretrained")), per_seed, len(trials))
+        untrained = _untrained_per_seed(out, trials)
+        if untrained:
+            row.vs_untrained = paired_improvement(
+                {s: v["mean_survival_s"] for s, v in per_seed.items()},
+                {s: v["mean_survival_s"] for s, v in untrained.items()})
+            baselines.append(_summary_row(f"untrained {label}", arm["extractor"], row.pretrained,
+                                          untrained, len(trials), kind="baseline"))
+        rows.append(row)
+    for name, runs in read_baselines(out).items():
+        if name in SCRIPTED_LABELS:
+            per = {s: Evaluation.from_dict(ev).aggregates() for s, ev in runs.items() if "per_episode" in ev}
+            baselines.append(_summary_row(SCRIPTED_LABELS[name], name, False, per, len(runs), kind="baseline"))
     cfg = study.get("config", {})
     return Summary(
         out=str(out), scenario=study.get("scenario", "?"), steps=int(study.get("steps", 0)),
         episodes=int(cfg.get("eval", {}).get("episodes", 0)), rows=rows, missing=missing,
+        baselines=baselines,
     )
+
+
+def _summary_row(label: str, extractor: str, pretrained: bool, per_seed: dict[int, dict[str, float]],
+                 total: int, kind: str = "arm") -> SummaryRow:
+    vals = list(per_seed.values())
+    r_mean, r_ci = mean_ci([v["mean_return"] for v in vals])
+    s_mean, s_ci = mean_ci([v["mean_survival_s"] for v in vals])
+    return SummaryRow(
+        label=label, extractor=extractor, pretrained=pretrained, seeds_done=len(vals), seeds_total=total,
+        return_mean=r_mean, return_ci=r_ci, survival_s_mean=s_mean, survival_s_ci=s_ci,
+        crash_rate=mean_ci([v["crash_rate"] for v in vals])[0],
+        off_road_rate=mean_ci([v["off_road_rate"] for v in vals])[0],
+        train_time_s_mean=mean_ci([v["train_seconds"] for v in vals if "train_seconds" in v])[0],
+        per_seed=per_seed, kind=kind,
+    )
+
+
+def _untrained_per_seed(out: Path, trials: Sequence[Mapping[str, Any]]) -> dict[int, dict[str, float]]:
+    """Seed -> aggregates of each trial's step-0 evaluation (evaluation_untrained.json)."""
+    per: dict[int, dict[str, float]] = {}
+    for t in trials:
+        ev = read_json(out / t["folder"] / UNTRAINED_FILE)
+        if isinstance(ev, dict) and ev.get("per_episode"):
+            per[int(t["seed"])] = Evaluation.from_dict(ev).aggregates()
+    return per
 
 
 # -- evaluate a saved run ----------------------------------------------------
@@ -783,6 +1000,15 @@ def evaluate_run(
             f"{str(run)!r} has no model.zip (training did not finish); rerun its train/compare "
             "command to resume it."
         )
+    from drivefx_core.integrity import model_problem
+
+    status = read_json(run / "status.json")
+    expected = ((status or {}).get("checksums") or {}).get("model.zip") if isinstance(status, dict) else None
+    if why := model_problem(model_path, expected):
+        raise ConfigError(
+            f"{str(model_path)!r} is {why}; rerun the train/compare command that made it: it "
+            "retrains the model from the trial's newest checkpoint (the damaged file is kept)."
+        )
     _positive_int(episodes, "--episodes")
     cfg = Config.from_dict(meta["config"])
     n = episodes or cfg.eval.episodes
@@ -791,8 +1017,17 @@ def evaluate_run(
         if out.is_dir():
             raise ConfigError(f"--out {str(out)!r} is a folder; pass a .json file path.")
         check_out_dir(out.parent if str(out.parent) else ".", what="folder of --out")
-    with loading_saved_model():
-        model = PPO.load(model_path, device="cpu")
+    try:
+        with loading_saved_model():
+            model = PPO.load(model_path, device="cpu")
+    except DrivefxError:
+        raise
+    except Exception as exc:  # a zip that passes its CRCs but does not load
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        raise ConfigError(
+            f"{str(model_path)!r} cannot be loaded ({type(exc).__name__}: {first[:200]}); rerun the "
+            "train/compare command that made it to retrain it from its newest checkpoint."
+        ) from None
     ev = evaluate(
         model, cfg.env.scenario, seeds=eval_seeds(n, cfg.eval.first_seed),
         env_options=env_options(cfg.env.stack_size, cfg.env.config),

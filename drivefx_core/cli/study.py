@@ -6,6 +6,7 @@ anything trains; the ``drivefx`` group prints it as one line (exit status 2).
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -59,11 +60,16 @@ def _fmt(x: Any, nd: int = 2) -> str:
 def _result_line(res) -> str:
     where = f"{res.label} seed {res.seed}"
     if res.state != "done":
-        return f"  FAILED  {where}: {res.error} (see {res.out}/error.txt)"
+        word = {"interrupted": "STOPPED", "damaged": "DAMAGED"}.get(res.state, "FAILED")
+        see = f" (see {res.out}/error.txt)" if os.path.isfile(os.path.join(res.out, "error.txt")) \
+            and res.state == "failed" else ""
+        return f"  {word:<7} {where}: {res.error}{see}"
     ev = res.evaluation or {}
     tag = "skipped (done before)" if res.skipped else (
         f"resumed from step {res.resumed_from}" if res.resumed_from else "trained"
     )
+    if res.note:  # re-evaluated or repaired: never call that "trained"
+        tag = res.note
     return (
         f"  done    {where}: return {_fmt(ev.get('mean_return'))}, survival "
         f"{_fmt(ev.get('mean_survival_s'), 1)} s, crash {_fmt(ev.get('crash_rate'))}, "
@@ -119,6 +125,9 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 @click.option("--executor", "executor_name", default="local", metavar="local|ray",
               help="Where trials run: local (one after another, here) or ray (one Ray task per "
                    "trial; pip install 'drivefx[ray]'; docs/scaling.md).")
+@click.option("--jobs", metavar="N|auto",
+              help="Local executor: trials at once, each in its own process with its share of the "
+                   "cores (study.jobs, default 1; auto = cores // train.n_envs; docs/performance.md).")
 @click.option("--address", metavar="ADDR",
               help="Ray cluster to join (auto, HOST:6379, ray://HOST:10001); default: a local one.")
 @click.option("--cpus-per-trial", metavar="N", help="Ray: CPUs per trial (default train.n_envs).")
@@ -127,8 +136,11 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 @click.option("--report/--no-report", default=True, expose_value=False,
               callback=lambda ctx, _param, value: ctx.meta.__setitem__("drivefx.report", value),
               help="Write STUDY/report/ (drivefx report) at the end; a failed report only warns.")
+@click.option("--robustness", is_flag=True, default=False, expose_value=False,
+              callback=lambda ctx, _param, value: ctx.meta.__setitem__("drivefx.robustness", value),
+              help="Then run drivefx robustness on the study (every arm x condition; docs/robustness.md).")
 def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_file, sets, progress,
-                    executor_name, address, cpus_per_trial, gpus_per_trial):
+                    executor_name, jobs, address, cpus_per_trial, gpus_per_trial):
     """Train and evaluate every EXTRACTOR x seed, then summarise (default: the paper's four).
 
     Rerunning the same command skips finished trials and resumes the others.
@@ -138,12 +150,23 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
 
     executor = make_executor(executor_name, address=address, cpus_per_trial=cpus_per_trial,
                              gpus_per_trial=gpus_per_trial, progress=progress)
+    if jobs is not None and str(executor_name).strip().lower() != "local":
+        raise ConfigError("--jobs is for the local executor; with --executor ray, Ray runs as many "
+                          "trials at once as --cpus-per-trial lets fit.")
+    jobs = None if jobs is None else (0 if str(jobs).strip().lower() == "auto" else
+                                      positive_int(jobs, "--jobs"))
     plan = plan_study(
         list(extractors) or None, steps=positive_int(steps, "--steps"), seeds=positive_int(seeds, "--seeds"),
         scenario=scenario, out=out, config=config_file, sets=sets, pretrained=pretrained,
-        command=sys.argv, progress=progress,
+        command=sys.argv, progress=progress, jobs=jobs,
     )
+    if executor_name.strip().lower() == "local":  # trials run here (a Ray worker checks its own)
+        from drivefx_core.config import check_device
+
+        check_device(plan.config.ppo.device)
     _echo_notices(plan.notices)
+    for line in plan.repairs:
+        click.echo(f"Repair: {line}")
     n, todo = len(plan.specs), len(plan.pending)
     click.echo(
         f"Study {plan.out}: {len(plan.arms)} extractor(s) x {len(plan.seeds)} seed(s) = {n} trial(s) "
@@ -154,6 +177,10 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
     console = _console()
     console.print(summary.rich_table())
     click.echo(f"Summary: {plan.out}/summary.csv, {plan.out}/summary.md")
+    if click.get_current_context().meta.get("drivefx.robustness"):  # --robustness: before the report
+        from drivefx_core.cli.robustness import robustness_after_compare
+
+        robustness_after_compare(plan.out)
     if click.get_current_context().meta.get("drivefx.report", True):  # --no-report skips it
         try:  # never fails the compare: report_after_compare prints a warning instead
             from drivefx_core.report import report_after_compare
@@ -173,14 +200,25 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
 @click.argument("run")
 @click.option("--episodes", metavar="N", help="Episodes (default: the trial's eval.episodes).")
 @click.option("--out", metavar="FILE", help="Write the evaluation JSON here.")
-def evaluate_command(run, episodes, out):
+@click.option("--scenario", metavar="NAME", help="Evaluate on another scenario with the same action space "
+              "(docs/robustness.md).")
+@click.option("--perturb", multiple=True, metavar="KIND=LEVEL",
+              help="Perturb the evaluation, e.g. noise=2 (repeatable; levels 0-3; docs/robustness.md).")
+def evaluate_command(run, episodes, out, scenario, perturb):
     """Evaluate the model.zip of trial folder RUN on its fixed evaluation seeds."""
     from rich.table import Table
 
     from drivefx_core.study import evaluate_run
 
-    ev = evaluate_run(run, episodes=positive_int(episodes, "--episodes"), out=out)
-    table = Table(title=f"{run}: {ev.n_episodes} episodes of {ev.scenario} (deterministic)")
+    condition = ""
+    if scenario or perturb:  # drivefx_core.robustness checks everything before an episode runs
+        from drivefx_core.robustness import evaluate_run_under
+
+        ev, cond = evaluate_run_under(run, scenario, perturb, positive_int(episodes, "--episodes"), out)
+        condition = f", {cond.id}"
+    else:
+        ev = evaluate_run(run, episodes=positive_int(episodes, "--episodes"), out=out)
+    table = Table(title=f"{run}: {ev.n_episodes} episodes of {ev.scenario}{condition} (deterministic)")
     for h in ("seed", "steps", "survival s", "return", "end"):
         table.add_column(h, justify="right")
     for e in ev.episodes:
@@ -192,6 +230,8 @@ def evaluate_command(run, episodes, out):
         f"mean return {ev.mean_return:.3f} (sd {ev.std_return:.3f}), mean survival "
         f"{ev.mean_survival_s:.2f} s, crash rate {ev.crash_rate:.2f}, off-road rate {ev.off_road_rate:.2f}"
     )
+    if condition:
+        click.echo(f"Condition: {condition.lstrip(', ')} (docs/robustness.md)")
     if out:
         click.echo(f"Wrote {out}")
 

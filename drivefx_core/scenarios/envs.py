@@ -21,6 +21,7 @@ Every env here:
 from __future__ import annotations
 
 import copy
+import math
 import os
 from collections.abc import Mapping
 from typing import Any, ClassVar
@@ -76,6 +77,8 @@ DRIVEFX_CONFIG_KEYS = frozenset(
         "terminate_off_road",
         "off_road_reward",
         "opponents_range",
+        "opponent_speed_range",
+        "ego_speed",
         FAST_RENDER_KEY,
         FAST_LANES_KEY,
     }
@@ -150,8 +153,61 @@ def _merge_config(scenario_name: str, base_keys: set[str], stack_size: Any, over
         else:
             config[key] = copy.deepcopy(value)
     config["observation"]["stack_size"] = int(stack_size)
-    config["observation"]["observation_shape"] = tuple(config["observation"]["observation_shape"])
+    shape = config["observation"]["observation_shape"]
+    if isinstance(shape, list | tuple):  # anything else: _check_values names it
+        config["observation"]["observation_shape"] = tuple(shape)
     return config
+
+
+#: highway-env action types a drivefx scenario can drive with (PPO handles Box and Discrete).
+ACTION_TYPES = ("ContinuousAction", "DiscreteAction", "DiscreteMetaAction")
+#: largest observation side in pixels: a rollout stores n_steps x stack x W x H floats
+MAX_OBSERVATION_SIDE = 1024
+_MAX_DURATION_S = 86_400.0
+_MAX_FREQUENCY_HZ = 1000.0
+
+
+def _positive_number(what: str, value: Any, upper: float, fix: str) -> None:
+    ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+    if not ok or not (0 < float(value) <= upper):
+        raise ConfigError(f"{what}={value!r} is not valid: it must be a number in (0, {upper:g}]; {fix}.")
+
+
+def _check_values(scenario_name: str, config: Mapping[str, Any], action_types: tuple[str, ...]) -> None:
+    """The values highway-env would crash on (or run with, meaninglessly), as one-line errors."""
+    _positive_number("config['duration']", config.get("duration"), _MAX_DURATION_S,
+                     "pass the episode length in seconds, e.g. duration=60")
+    for key in ("policy_frequency", "simulation_frequency"):
+        if key in config:
+            _positive_number(f"config[{key!r}]", config[key], _MAX_FREQUENCY_HZ, f"pass e.g. {key}=5")
+    obs = config["observation"]
+    shape = obs.get("observation_shape")
+    if not isinstance(shape, list | tuple) or len(shape) != 2 or not all(
+        isinstance(x, int | np.integer) and not isinstance(x, bool) and 8 <= x <= MAX_OBSERVATION_SIDE
+        for x in shape
+    ):
+        raise ConfigError(
+            f"config['observation']['observation_shape']={shape!r} is not valid: it must be two "
+            f"integers [W, H] in [8, {MAX_OBSERVATION_SIDE}] pixels; pass e.g. [64, 64]."
+        )
+    if "scaling" in obs:
+        _positive_number("config['observation']['scaling']", obs["scaling"], 1000.0,
+                         "pass pixels per metre, e.g. scaling=3.0")
+    weights = obs.get("weights")
+    if weights is not None and (not isinstance(weights, list | tuple) or len(weights) != 3 or not all(
+            isinstance(w, int | float) and not isinstance(w, bool) and math.isfinite(w) for w in weights)):
+        raise ConfigError(
+            f"config['observation']['weights']={weights!r} is not valid: it must be 3 numbers (R, G, B); "
+            "pass e.g. [0.5, 0.5, 0.0]."
+        )
+    kind = config["action"].get("type")
+    if kind not in action_types:
+        others = "" if set(action_types) == set(ACTION_TYPES) else \
+            f" ({', '.join(t for t in ACTION_TYPES if t not in action_types)} does not work here)"
+        raise ConfigError(
+            f"config['action']['type']={kind!r} is not supported by scenario {scenario_name!r}; use one "
+            f"of {', '.join(action_types)}{others}."
+        )
 
 
 class DrivefxEnvMixin:
@@ -162,6 +218,8 @@ class DrivefxEnvMixin:
     REWARD: ClassVar[str] = "stock"
     #: base-env config keys this scenario replaces, with the fix to suggest.
     REPLACED_KEYS: ClassVar[Mapping[str, str]] = {}
+    #: action types the scenario's vehicles can be driven with
+    ACTION_TYPES: ClassVar[tuple[str, ...]] = ACTION_TYPES
 
     def __init__(
         self,
@@ -179,6 +237,7 @@ class DrivefxEnvMixin:
                 )
         base_keys = set(super().default_config())  # type: ignore[misc]
         full_config = _merge_config(self.SCENARIO, base_keys, stack_size, config)
+        _check_values(self.SCENARIO, full_config, self.ACTION_TYPES)
         # instance copy: AbstractEnv.update_metadata writes into the class dict otherwise
         self.metadata = {
             "render_modes": ["human", "rgb_array"],
@@ -359,6 +418,8 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
     SCENARIO = "paper"
     REWARD = "paper"
     REPLACED_KEYS = {"other_vehicles": "set config={'opponents_range': [low, high]} instead"}
+    # the racetrack ego is a plain Vehicle: DiscreteMetaAction needs lane-following controllers
+    ACTION_TYPES = ("ContinuousAction", "DiscreteAction")
 
     def _paper_weights(self) -> Mapping[str, float]:
         return {key: float(self.config[key]) for key in PAPER_REWARD}
@@ -384,7 +445,10 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
         Stock racetrack places 1 front vehicle plus ``integers(other_vehicles)``
         more and silently drops any within 20 m of another, so the count is not
         uniform. Here the count is drawn first (uniform, env RNG) and positions
-        are re-drawn until every opponent fits.
+        are re-drawn until every opponent fits. Opponents start at a uniform speed in
+        ``opponent_speed_range`` (default [6, 9] m/s, which IDM keeps as target, capped by
+        the track's 10 m/s limit); the ego at ``ego_speed`` (default: the lane's 10 m/s).
+        Both keys are unset in the scenario: drivefx's robustness perturbations set them.
         """
         rng = self.np_random
         low, high = (int(v) for v in self.config["opponents_range"])
@@ -394,11 +458,17 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
                 f"[low, high] with 0 <= low <= high; pass e.g. [1, 5]."
             )
         target = int(rng.integers(low, high + 1))
+        v_low, v_high = (float(v) for v in self.config.get("opponent_speed_range", (6.0, 9.0)))
+        if not 0 <= v_low <= v_high:
+            raise ConfigError(
+                f"opponent_speed_range={self.config['opponent_speed_range']!r} is not valid: it must "
+                f"be [low, high] m/s with 0 <= low <= high; pass e.g. [6, 9]."
+            )
 
         self.controlled_vehicles = []
         lane_index = ("a", "b", int(rng.integers(2)))
         ego = self.action_type.vehicle_class.make_on_lane(
-            self.road, lane_index, speed=None, longitudinal=rng.uniform(20, 50)
+            self.road, lane_index, speed=self.config.get("ego_speed"), longitudinal=rng.uniform(20, 50)
         )
         self.controlled_vehicles.append(ego)
         self.road.vehicles.append(ego)
@@ -411,7 +481,7 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
             longitudinal=rng.uniform(
                 low=0.0, high=self.road.network.get_lane(("b", "c", 0)).length
             ),
-            speed=6.0 + rng.uniform(high=3.0),
+            speed=v_low + rng.uniform(high=v_high - v_low),
         )
         self.road.vehicles.append(front)
         placed, attempts = 1, 0
@@ -424,7 +494,7 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
                 longitudinal=rng.uniform(
                     low=0.0, high=self.road.network.get_lane(rand_lane_index).length
                 ),
-                speed=6.0 + rng.uniform(high=3.0),
+                speed=v_low + rng.uniform(high=v_high - v_low),
             )
             if all(np.linalg.norm(vehicle.position - v.position) >= 20 for v in self.road.vehicles):
                 self.road.vehicles.append(vehicle)
