@@ -13,7 +13,7 @@ import click
 from drivefx_core import __version__
 from drivefx_core.cli.bench import bench_command
 from drivefx_core.cli.extractors import describe_command, list_extractors_command, plugins_command
-from drivefx_core.cli.report import report_command
+from drivefx_core.cli.report import export_command, report_command
 from drivefx_core.cli.scenarios import scenarios_command
 from drivefx_core.cli.study import compare_command, evaluate_command, train_command
 from drivefx_core.errors import DrivefxError
@@ -41,7 +41,7 @@ def cli() -> None:
 
 for _command in (
     list_extractors_command, describe_command, plugins_command, scenarios_command,
-    train_command, compare_command, evaluate_command, report_command, bench_command,
+    train_command, compare_command, evaluate_command, report_command, export_command, bench_command,
 ):
     cli.add_command(_command)
 

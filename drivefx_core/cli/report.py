@@ -34,4 +34,24 @@ def report_command(study, out, no_media, reps):
                f"in {rep.out})")
 
 
-__all__ = ["report_command"]
+@click.command("export")
+@click.argument("study")
+@click.argument("dest")
+@click.option("--no-report", is_flag=True, default=False, help="Leave STUDY/report/ out.")
+def export_command(study, dest, no_report):
+    """Copy the small files of study folder STUDY into DEST (e.g. results/NAME), to commit them.
+
+    study.json, summary.csv/md, baselines.json, report/, and per trial config.json,
+    versions.json, status.json, command.txt, evaluation.json, evaluation_untrained.json,
+    eval_curve.csv, progress.csv (error.txt if any). No models or checkpoints:
+    `drivefx report DEST` rebuilds the report from these files alone.
+    """
+    from drivefx_core.export import export_study
+
+    files = export_study(study, dest, report=not no_report)
+    size = sum(f.stat().st_size for f in files)
+    click.echo(f"Exported {len(files)} file(s), {size / 1e6:.1f} MB, to {dest}; rebuild its report with "
+               f"`drivefx report {dest}`.")
+
+
+__all__ = ["export_command", "report_command"]

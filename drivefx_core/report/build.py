@@ -22,7 +22,10 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core.provenance import atomic_write_json, now_iso
+from drivefx_core.report.baselines import baseline_section
 from drivefx_core.report.data import ArmData, StudyData, TrialData, load_study
+from drivefx_core.report.power import method as power_method
+from drivefx_core.report.power import seed_power
 from drivefx_core.report.stats import DEFAULT_REPS, METRICS, MetricStats, metric_stats
 
 REPORT_DIR = "report"
@@ -211,6 +214,13 @@ def build_report(
     stats = metric_stats(data.arms, reps=reps, seed=seed)
     warnings = _warnings(data, stats)
 
+    say("baselines (untrained, random steering, lane keeper)")
+    baselines, base_warnings = baseline_section(data, reps, seed, say)
+    warnings += base_warnings
+    say("seeds needed per comparison (bootstrap power)")
+    power = {m: seed_power({label: a.per_seed for label, a in stats[m].arms.items()}, seed=seed)
+             for m in METRICS}
+
     say("cost of each extractor")
     costs = arm_costs(data, DEFAULT_LATENCY_REPS if latency_reps is None else latency_reps)
     for label, c in costs.items():
@@ -260,6 +270,8 @@ def build_report(
             "bootstrap_seed": seed,
         },
         "metrics": {k: v.to_dict() for k, v in stats.items()},
+        "baselines": baselines,
+        "seed_power": {"method": power_method(), "metrics": power},
         "trials": [_trial_record(t) for t in data.trials],
         "missing": [{"label": t.label, "seed": t.seed, "state": t.state, "reason": t.reason,
                      "folder": t.rel_folder} for t in data.missing],

@@ -94,6 +94,9 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
         if rows:
             b.append(("table", [f"{title}: P(row > column)", *labels], rows))
 
+    b += _baseline_blocks(rec)
+    b += _power_blocks(rec)
+
     # -- cost
     b.append(("h2", "Cost beside score"))
     b.append(("p", "Parameters and FLOPs of one forward pass on one observation (torch's flop counter, "
@@ -202,6 +205,78 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
         "P(Y > X) = 1 - P(X > Y).",
         "Failed, unfinished or missing trials are left out of every number and listed above.",
     ]))
+    return b
+
+
+def _baseline_blocks(rec: dict[str, Any]) -> list[Block]:
+    base = rec.get("baselines") or {}
+    b: list[Block] = [("h2", "Baselines")]
+    rows = base.get("rows") or []
+    if not rows:
+        b.append(("p", "No baseline was recorded for this study (see warnings)."))
+        return b
+    b.append(("p", "The same evaluation races as the arms. `untrained <arm>`: each trial's network at "
+                   "step 0, evaluated before it learns (evaluation_untrained.json; the first point of its "
+                   "learning curve). `random steering`: uniform in [-1, 1], one random stream per study "
+                   "seed. `lane keeper`: a scripted controller on the simulator's true state (steer = "
+                   "1.2 x heading error to the lane 5 m ahead - 0.25 x lateral offset), which follows "
+                   "its lane and never overtakes: deterministic, one run. Same statistics as the arms."))
+    for metric, (title, nd) in METRIC_TITLES.items():
+        trs = []
+        for r in rows:
+            m = r["metrics"].get(metric, {})
+            trs.append([r["label"], str(m.get("n_seeds", 0)), *(_est(m.get(k), nd) for k in STAT_NAMES)])
+        b.append(("h3", f"{title}: baselines"))
+        b.append(("table", ["baseline", "seeds", *(f"{v} [95% CI]" for v in STAT_NAMES.values())], trs))
+    imp = base.get("improvement_over_untrained") or {}
+    if imp:
+        b.append(("h3", "Improvement over the untrained network"))
+        b.append(("p", "Trained minus untrained, paired by trial seed: mean difference with a 95% "
+                       "percentile bootstrap CI over seeds, and the ratio of the means."))
+        trs = []
+        for label, d in imp.items():
+            cells = [label, str((d.get("survival_s") or {}).get("n", 0))]
+            for metric, nd in (("survival_s", 2), ("return", 2)):
+                v = d.get(metric) or {}
+                ratio = "n/a" if v.get("ratio") is None else f"x{v['ratio']:.2f}"
+                cells += [_est({"value": v.get("difference"), "ci95": v.get("ci95")}, nd), ratio]
+            trs.append(cells)
+        b.append(("table", ["extractor", "paired seeds", "survival s: difference [95% CI]",
+                            "survival ratio", "return: difference [95% CI]", "return ratio"], trs))
+    return b
+
+
+def _power_blocks(rec: dict[str, Any]) -> list[Block]:
+    sp = rec.get("seed_power") or {}
+    metrics = sp.get("metrics") or {}
+    b: list[Block] = [("h2", "Seeds needed to separate each pair")]
+    pairs = [p for m in metrics.values() for p in m]
+    if not pairs:
+        b.append(("p", "Needs at least two arms with 2 or more finished seeds each."))
+        return b
+    meth = sp.get("method") or {}
+    grid = meth.get("grid") or []
+    b.append(("p", f"Bootstrap power from the measured per-seed scores: for n seeds per arm (n in "
+                   f"{', '.join(str(n) for n in grid)}), {meth.get('outer')} studies of n seeds per arm "
+                   "are drawn with replacement from the measured seeds, and power(n) is the fraction whose "
+                   f"95% bootstrap CI ({meth.get('inner')} resamples) of the difference excludes 0. Seeds "
+                   f"needed = smallest n with power >= {meth.get('target_power', 0.8):.0%}; "
+                   f"'> {grid[-1] if grid else '?'}' = not separable within the grid. It treats the measured "
+                   "seeds as the population: an order of magnitude, not a promise."))
+    for metric, (title, nd) in METRIC_TITLES.items():
+        trs = []
+        for p in metrics.get(metric) or []:
+            need = p.get("seeds_needed") or {}
+            cells = [f"{p['x']} vs {p['y']}", ", ".join(str(v) for v in p["n_seeds"].values())]
+            for stat in ("iqm", "mean"):
+                n = need.get(stat)
+                cells += [_num((p.get("difference") or {}).get(stat), nd),
+                          str(n) if n is not None else f"> {grid[-1] if grid else '?'}"]
+            trs.append(cells)
+        if trs:
+            b.append(("h3", f"{title}: seeds per arm for 80% power"))
+            b.append(("table", ["pair", "measured seeds", "IQM difference", "seeds needed (IQM)",
+                                "mean difference", "seeds needed (mean)"], trs))
     return b
 
 

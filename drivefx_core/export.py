@@ -1,0 +1,80 @@
+"""Copy a study's small files, the ones worth committing, to another folder (``drivefx export``).
+
+What is copied: the study's ``study.json``, ``summary.csv``/``.md``, ``baselines.json`` and
+its ``report/`` folder, and per trial the files that hold its settings and results
+(:data:`TRIAL_FILES`). Never models, checkpoints or TensorBoard events. The copy is a
+study folder: ``drivefx report DEST`` rebuilds the report from it alone (without models,
+so without episode GIFs and attention maps).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+from drivefx_core.baselines import BASELINES_FILE
+from drivefx_core.errors import ConfigError
+from drivefx_core.provenance import read_json
+from drivefx_core.trial import (
+    COMMAND_FILE,
+    CONFIG_FILE,
+    ERROR_FILE,
+    EVAL_CURVE_FILE,
+    EVALUATION_FILE,
+    PROGRESS_FILE,
+    STATUS_FILE,
+    UNTRAINED_FILE,
+    VERSIONS_FILE,
+)
+
+STUDY_FILES = ("study.json", "summary.csv", "summary.md", BASELINES_FILE)
+TRIAL_FILES = (CONFIG_FILE, VERSIONS_FILE, STATUS_FILE, COMMAND_FILE, EVALUATION_FILE, UNTRAINED_FILE,
+               EVAL_CURVE_FILE, PROGRESS_FILE, ERROR_FILE)
+REPORT_DIR = "report"
+
+
+def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: bool = True) -> list[Path]:
+    """Copy the small files of ``study`` into ``dest``; returns the files written.
+
+    ``dest`` must be new, empty, or an earlier export of the same study (same settings
+    fingerprint), which is updated. Raises ``ConfigError`` (one line) otherwise.
+    """
+    src, dst = Path(study).expanduser(), Path(dest).expanduser()
+    record = read_json(src / "study.json")
+    if not isinstance(record, dict):
+        raise ConfigError(f"{str(src)!r} is not a study folder (no readable study.json); "
+                          "pass the --out folder of a drivefx compare.")
+    if dst.resolve() == src.resolve():
+        raise ConfigError(f"the export folder {str(dst)!r} is the study itself; choose another folder.")
+    if dst.exists():
+        if not dst.is_dir():
+            raise ConfigError(f"export folder {str(dst)!r} is a file; pass a folder path.")
+        old = read_json(dst / "study.json")
+        if old is None and any(not p.name.startswith(".") for p in dst.iterdir()):
+            raise ConfigError(f"export folder {str(dst)!r} is not empty and holds no study; "
+                              "use a new or empty folder.")
+        if old is not None and old.get("settings_fingerprint") != record.get("settings_fingerprint"):
+            raise ConfigError(f"export folder {str(dst)!r} holds another study (other settings); "
+                              "use a new or empty folder.")
+    written: list[Path] = []
+
+    def copy(rel: Path) -> None:
+        if (src / rel).is_file():
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(src / rel, dst / rel)
+            written.append(dst / rel)
+
+    for name in STUDY_FILES:
+        copy(Path(name))
+    for t in record.get("trials", []):
+        for name in TRIAL_FILES:
+            copy(Path(t["folder"]) / name)
+    if report and (src / REPORT_DIR).is_dir():
+        for p in sorted((src / REPORT_DIR).iterdir()):
+            if p.is_file():
+                copy(Path(REPORT_DIR) / p.name)
+    return written
+
+
+__all__ = ["STUDY_FILES", "TRIAL_FILES", "export_study"]
