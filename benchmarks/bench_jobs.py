@@ -8,7 +8,8 @@ ratios within a round, not absolute times across runs):
 * ``sequential``: ``drivefx compare`` (one trial after another, torch's default threads);
 * ``sequential-passive``: the same with ``OMP_WAIT_POLICY=PASSIVE GOMP_SPINCOUNT=0`` exported;
 * ``jobs2``: ``--jobs 2`` (two processes, 1 torch thread each, passive OpenMP);
-* ``ray``: ``--executor ray`` (a local Ray cluster, 1 CPU per trial).
+* ``ray``: ``--executor ray`` (a local Ray cluster, 1 CPU per trial);
+* ``sequential-1thread``: one after another with ``train.torch_threads=1``.
 
     python benchmarks/bench_jobs.py --steps 1024 --rounds 2 --out benchmarks/results/bench_jobs
 
@@ -53,6 +54,7 @@ MODES = {
     "jobs2": (["--jobs", "2"], {}),
     "ray": (["--executor", "ray"], {}),
     "sequential-passive": ([], {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "0"}),
+    "sequential-1thread": (["--set", "train.torch_threads=1"], {}),
 }
 
 
@@ -97,9 +99,11 @@ def main() -> None:
                 walls[m].append(row[m])
                 print(f"round {r + 1} {m}: {row[m]:.1f} s", flush=True)
             rounds.append(row)
+            print(json.dumps({"round": r + 1, **row}), flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     ratios = [{m: round(row["sequential"] / row[m], 3) for m in row} for row in rounds if "sequential" in row]
+    modes = [m for m in modes if all(m in row for row in rounds)]
     try:
         load = os.getloadavg()
     except OSError:

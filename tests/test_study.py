@@ -76,7 +76,7 @@ def test_summary_has_one_row_per_extractor_matching_trial_evaluations(study):
     assert [r.label for r in summary.rows] == EXTRACTORS
     assert summary.missing == []
     with open(out / "summary.csv") as fh:
-        csv_rows = {r["extractor"]: r for r in csv.DictReader(fh)}
+        csv_rows = {r["extractor"]: r for r in csv.DictReader(fh) if r["kind"] == "arm"}
     assert set(csv_rows) == set(EXTRACTORS)
     md = (out / "summary.md").read_text()
     for row in summary.rows:

@@ -324,6 +324,9 @@ class RayExecutor:
                 ray.init(address=self.address, runtime_env=self.job_runtime_env(),
                          logging_level="warning")
             else:
+                # Ray starts workers at nice 15: on a shared machine the trials then get almost
+                # no CPU (measured in docs/performance.md); a local study runs at our priority
+                os.environ.setdefault("RAY_worker_niceness", "0")
                 ray.init(num_cpus=self.num_cpus or os.cpu_count() or 1, include_dashboard=False,
                          runtime_env=self.job_runtime_env(), logging_level="warning")
         except Exception as exc:
