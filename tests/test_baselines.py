@@ -25,7 +25,6 @@ from drivefx_core.baselines import (
 )
 from drivefx_core.config import parse_value
 from drivefx_core.study import compare, summarize
-from tests.conftest import assert_one_line_error, run_cli
 
 SETS = [
     "ppo.n_steps=64",
@@ -186,6 +185,14 @@ def test_report_rebuilds_from_exported_small_files(studies, tmp_path):
     export_study(seq, dest)  # an earlier export of the same study is updated
 
 
-def test_jobs_cli_errors():
-    assert_one_line_error(run_cli("compare", "nature_cnn", "--jobs", "0"), "--jobs")
-    assert_one_line_error(run_cli("compare", "nature_cnn", "--jobs", "2", "--executor", "ray"), "--jobs")
+@pytest.mark.parametrize("args", [["--jobs", "0"], ["--jobs", "two"], ["--jobs", "2", "--executor", "ray"]])
+def test_jobs_cli_errors(args, tmp_path):
+    from click.testing import CliRunner
+
+    from drivefx_core.cli.main import cli
+
+    res = CliRunner().invoke(cli, ["compare", "nature_cnn", "--out", str(tmp_path / "s"), *args])
+    assert res.exit_code == 2 and "Traceback" not in res.output
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "--jobs" in lines[0], res.stderr
+    assert not (tmp_path / "s").exists()  # refused before anything was planned
