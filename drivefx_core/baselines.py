@@ -47,6 +47,11 @@ class RandomSteering:
     """Uniform random actions in the action space's bounds (SB3 ``predict`` interface)."""
 
     def __init__(self, action_space: Any, seed: int) -> None:
+        if not hasattr(action_space, "low"):
+            from drivefx_core.errors import ConfigError
+
+            raise ConfigError(f"the random-steering baseline needs a continuous (Box) action space, got "
+                              f"{action_space}; it is defined for steering scenarios such as paper.")
         self.low = np.asarray(action_space.low, dtype=np.float32)
         self.high = np.asarray(action_space.high, dtype=np.float32)
         self.rng = np.random.default_rng(int(seed))
@@ -111,8 +116,11 @@ def evaluate_baseline(name: str, config: Mapping[str, Any], seed: int = 0) -> di
     :param seed: the random stream of ``random`` (ignored by the deterministic lane keeper).
     Returns :meth:`Evaluation.to_dict` plus ``baseline`` and ``seed``.
     """
+    from drivefx_core.errors import ConfigError
     from drivefx_core.evaluation import evaluate
 
+    if name not in SCRIPTED:
+        raise ConfigError(f"unknown baseline {name!r}; choose one of: {', '.join(SCRIPTED)}.")
     env, seeds, deterministic, scenario = _env_and_seeds(config)
     try:
         policy = RandomSteering(env.action_space, seed) if name == "random" else LaneKeeper(env)

@@ -107,6 +107,8 @@ class LocalPoolExecutor:
 
     def _collect(self, proc: subprocess.Popen, result_path: Path, spec: TrialSpec) -> TrialResult:
         data = read_json(result_path)
+        if isinstance(data, dict) and "error_outside_trial" in data:  # e.g. a settings clash
+            return _failed(spec, data["error_outside_trial"])
         if isinstance(data, dict) and proc.returncode == 0:
             res = TrialResult(**data)
             res.out = spec.out
@@ -198,6 +200,10 @@ def _job_main(argv: Sequence[str]) -> int:
         res = run_trial(spec)
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:  # outside run_trial's own net (it records failures inside a trial)
+        first = (str(exc).strip().splitlines() or [""])[0]
+        atomic_write_json(Path(result_path), {"error_outside_trial": f"{type(exc).__name__}: {first}"})
+        return 1
     atomic_write_json(Path(result_path), asdict(res))
     return 0
 
