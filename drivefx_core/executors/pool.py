@@ -107,8 +107,10 @@ class LocalPoolExecutor:
 
     def _collect(self, proc: subprocess.Popen, result_path: Path, spec: TrialSpec) -> TrialResult:
         data = read_json(result_path)
-        if isinstance(data, dict) and "error_outside_trial" in data:  # e.g. a settings clash
-            return _failed(spec, data["error_outside_trial"])
+        if isinstance(data, dict) and "error_outside_trial" in data:  # e.g. a settings clash:
+            res = read_result(spec.out, spec.label, spec.extractor, spec.seed)  # folder left as is
+            res.out, res.state, res.error = spec.out, "failed", data["error_outside_trial"]
+            return res
         if isinstance(data, dict) and proc.returncode == 0:
             res = TrialResult(**data)
             res.out = spec.out
