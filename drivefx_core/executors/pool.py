@@ -139,6 +139,9 @@ class LocalPoolExecutor:
                 while todo and len(running) < self.jobs:
                     i = todo.pop(0)
                     running[i] = self._start(specs[i], workdir, i)
+                    # the jobs draw no progress bars: say what runs where
+                    print(f"  started {specs[i].description or specs[i].label + ' seed ' + str(specs[i].seed)} "
+                          f"(pid {running[i][0].pid}, {self.threads} torch thread(s))", file=sys.stderr, flush=True)
                 for i, (proc, result_path) in list(running.items()):
                     if proc.poll() is None:
                         continue
