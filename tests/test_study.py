@@ -245,8 +245,12 @@ def test_sigkill_mid_trial_then_rerun_completes(tmp_path):
     assert steps == list(range(32, 481, 32))  # logs stitched: no gap, no duplicate
     with open(out / "summary.csv") as fh:
         rows = list(csv.DictReader(fh))
-    assert [r["extractor"] for r in rows] == ["nature_cnn", "sam_msnet"]
+    assert [r["extractor"] for r in rows if r["kind"] == "arm"] == ["nature_cnn", "sam_msnet"]
     assert all(r["seeds_done"] == "1" and r["return_ci95_low"] == "n/a" for r in rows)
+    # the resumed trial keeps the untrained evaluation of its first attempt (step 0 of its curve)
+    assert "untrained sam_msnet" in [r["extractor"] for r in rows]
+    with open(second / "eval_curve.csv") as fh:
+        assert [r["kind"] for r in csv.DictReader(fh)] == ["untrained", "final"]
     assert not (out / "study.lock").exists()
 
 
