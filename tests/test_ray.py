@@ -127,7 +127,8 @@ def test_ray_study_matches_a_local_run_and_a_rerun_skips_it(cluster, tmp_path):
     for r in (*ray_rows, *local_rows):
         r.pop("train_time_s_mean")
     assert _close(ray_rows, local_rows), (ray_rows, local_rows)
-    assert _close([r.return_mean for r in local.rows], [float(r["return_mean"]) for r in ray_rows])
+    assert _close([r.return_mean for r in local.rows],
+                  [float(r["return_mean"]) for r in ray_rows if r["kind"] == "arm"])
     md = (ray_out / "summary.md").read_text().splitlines()
     assert md[:6] == (local_out / "summary.md").read_text().splitlines()[:6]
 
