@@ -107,6 +107,10 @@ class LocalPoolExecutor:
 
     def _collect(self, proc: subprocess.Popen, result_path: Path, spec: TrialSpec) -> TrialResult:
         data = read_json(result_path)
+        if isinstance(data, dict) and "error_outside_trial" in data:  # e.g. a settings clash:
+            res = read_result(spec.out, spec.label, spec.extractor, spec.seed)  # folder left as is
+            res.out, res.state, res.error = spec.out, "failed", data["error_outside_trial"]
+            return res
         if isinstance(data, dict) and proc.returncode == 0:
             res = TrialResult(**data)
             res.out = spec.out
@@ -135,6 +139,9 @@ class LocalPoolExecutor:
                 while todo and len(running) < self.jobs:
                     i = todo.pop(0)
                     running[i] = self._start(specs[i], workdir, i)
+                    # the jobs draw no progress bars: say what runs where
+                    print(f"  started {specs[i].description or specs[i].label + ' seed ' + str(specs[i].seed)} "
+                          f"(pid {running[i][0].pid}, {self.threads} torch thread(s))", file=sys.stderr, flush=True)
                 for i, (proc, result_path) in list(running.items()):
                     if proc.poll() is None:
                         continue
@@ -198,6 +205,10 @@ def _job_main(argv: Sequence[str]) -> int:
         res = run_trial(spec)
     except KeyboardInterrupt:
         return 130
+    except Exception as exc:  # outside run_trial's own net (it records failures inside a trial)
+        first = (str(exc).strip().splitlines() or [""])[0]
+        atomic_write_json(Path(result_path), {"error_outside_trial": f"{type(exc).__name__}: {first}"})
+        return 1
     atomic_write_json(Path(result_path), asdict(res))
     return 0
 
