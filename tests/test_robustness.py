@@ -79,12 +79,12 @@ def _trial(study: Path, arm: str = "nature_cnn", seed: int = 0) -> Path:
 
 
 def _clean_and_perturbed(name: str, level: int, steps: int = 3, seed: int = 1_000_006):
-    """Observations of the same race, unperturbed and perturbed, same actions."""
+    """Observations of the same race, unperturbed (no wrapper) and perturbed, same actions."""
     zero = np.zeros(1, dtype=np.float32)
     out = []
-    for lv in (0, level):
-        cfg = P.env_config([(name, lv)], "paper", {})
-        env = P.wrap(make_env("paper", config=cfg or None), [(name, lv)])
+    for perturbations in ([], [(name, level)]):
+        cfg = P.env_config(perturbations, "paper", {})
+        env = P.wrap(make_env("paper", config=cfg or None), perturbations)
         obs = [env.reset(seed=seed)[0]]
         for _ in range(steps):
             obs.append(env.step(zero)[0])
@@ -97,7 +97,9 @@ def test_level_zero_is_the_identity_and_draws_are_seeded():
         if p.kind != "observation":
             assert P.env_config([(name, 0)], "paper", {"duration": 10}) == {"duration": 10}
             continue
-        (_, clean), (_, zero) = _clean_and_perturbed(name, 0, steps=2)
+        (plain, clean), (wrapped, zero) = _clean_and_perturbed(name, 0, steps=2)
+        assert not isinstance(plain, P.PerturbedObservation)
+        assert isinstance(wrapped, P.PerturbedObservation)  # the wrapper's own level-0 code runs
         for a, b in zip(clean, zero, strict=True):
             np.testing.assert_array_equal(a, b)
     # same seed: the same noise; another seed: other noise
