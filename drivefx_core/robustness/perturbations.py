@@ -1,14 +1,16 @@
 """The perturbation suite: what each perturbation does, exactly, at levels 0-3.
 
-Level 0 is the unperturbed evaluation (no wrapper, no config change); levels 1, 2
-and 3 are increasingly strong (docs/robustness.md has the table). Two kinds:
+Level 0 is the unperturbed evaluation (observation transforms at level 0 are exact
+identities, render and traffic ones change no config key); levels 1, 2 and 3 are
+increasingly strong (docs/robustness.md has the table). Three kinds:
 
 * **observation** perturbations change the image the policy receives, after the
   env drew it: Gaussian pixel noise, a brightness/contrast shift, occluding
   patches and an observation delay (:class:`PerturbedObservation`, a gymnasium
-  ``ObservationWrapper``), plus two that change how the env draws it: the
-  colour-to-grey weights and the zoom (``GrayscaleObservation`` ``weights`` and
-  ``scaling``, env config);
+  ``ObservationWrapper``);
+* **render** perturbations change how the env draws it: the colour-to-grey
+  weights and the zoom (``GrayscaleObservation`` ``weights`` and ``scaling``,
+  env config);
 * **traffic** perturbations change the simulation through env config keys of
   the ``paper`` scenario: the number of opponents, their speeds, the ego's speed.
 
