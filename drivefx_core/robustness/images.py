@@ -21,6 +21,8 @@ from drivefx_core.config import EVAL_SEED_FLOOR
 from drivefx_core.robustness import perturbations as P
 
 EXAMPLE_STEPS = 5
+#: bump when the figure changes: cached example grids are redrawn
+EXAMPLES_VERSION = 2
 #: the docs image's race: two opponents in view after 5 steps (1_000_000 has none)
 DOCS_SEED = EVAL_SEED_FLOOR + 6
 
@@ -80,7 +82,7 @@ def _label(name: str, v: Any) -> str:
     if name == "grey_weights":  # the weights themselves do not fit: the greys they give
         from drivefx_core.scenarios.rendering import EGO_COLOR, OPPONENT_COLOR, grey_level
 
-        return f"ego {grey_level(EGO_COLOR, v)} / opp {grey_level(OPPONENT_COLOR, v)}"
+        return f"ego {grey_level(EGO_COLOR, v)}, opp. {grey_level(OPPONENT_COLOR, v)}"
     return _short(v)
 
 
@@ -116,7 +118,7 @@ def examples_figure(frames: Mapping[str, list[np.ndarray]], title: str = ""):
             ax.imshow(frames[name][lv], cmap="gray", vmin=0, vmax=255, interpolation="nearest")
             ax.set_xticks([])
             ax.set_yticks([])
-            label = "level 0 (none)" if lv == 0 else f"{name}={lv}: {_label(name, p.value(lv))}"
+            label = "level 0 (none)" if lv == 0 else f"level {lv}: {_label(name, p.value(lv))}"
             ax.set_title(label, fontsize=7)
         axes[i][0].set_ylabel(name, fontsize=8)
     if title:

@@ -319,12 +319,12 @@ def run_robustness(
 
 def _examples(plan: RobustnessPlan) -> None:
     """``perturbations.png`` for the study's settings, unless it is there for the same ones."""
-    from drivefx_core.robustness.images import write_examples
+    from drivefx_core.robustness.images import EXAMPLES_VERSION, write_examples
 
     trial: TrialRun = plan.trials[0]["trial"]
     env = trial.config.env
     key = fingerprint({"scenario": env.scenario, "config": env.config, "stack": env.stack_size,
-                       "seeds": trial.eval_seeds()[:10], "table": P.table()})
+                       "seeds": trial.eval_seeds()[:10], "table": P.table(), "version": EXAMPLES_VERSION})
     png, meta = plan.out / "perturbations.png", plan.out / "perturbations.json"
     if png.is_file() and (read_json(meta) or {}).get("key") == key:
         return
