@@ -69,6 +69,9 @@ def test_module_path_attention_computes_in_its_input_dtype_under_autocast():
 def test_sam_msnet_torch_ops_on_cuda_match_the_cpu(monkeypatch):
     """fp32 on CUDA (torch ops: the C++ kernels are CPU-only) against the CPU's torch ops."""
     monkeypatch.setenv("DRIVEFX_SAM_KERNEL", "torch")
+    # torch lets cuDNN run fp32 convolutions in TF32 by default (10-bit mantissa): true fp32 here
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)
+    monkeypatch.setattr(torch.backends.cuda.matmul, "allow_tf32", False)
     torch.manual_seed(0)
     cpu = build_extractor("sam_msnet")
     gpu = copy.deepcopy(cpu).cuda()
@@ -100,7 +103,8 @@ def test_bf16_channels_last_fused_adam_train_on_cuda(name):
     with torch.no_grad():
         want, got = ref(x), fast(x)
     assert got.dtype == torch.float32
-    assert fast.speed_settings["device"] == "cuda" and fast.speed_settings["label"] == "bf16+channels_last"
+    settings = fast.speed_settings
+    assert settings["device"] == "cuda" and settings["label"] == "bf16+channels_last"
     rel = (got - want).norm() / want.norm().clamp_min(1e-6)
     assert rel < 0.1, rel  # bf16 keeps ~3 significant digits per layer
     before = [p.detach().clone() for p in fast.parameters()]
@@ -116,7 +120,8 @@ def test_auto_speed_is_measured_on_cuda(tmp_path, monkeypatch):
     from drivefx_core.speed import resolve_speed
 
     monkeypatch.setenv("DRIVEFX_CACHE_DIR", str(tmp_path))
-    s = resolve_speed("nature_cnn", (1, 150, 150), "auto", "auto", "cuda", fused_adam="auto", repeats=2)
+    s = resolve_speed("nature_cnn", (1, 150, 150), "auto", "auto", "cuda", fused_adam="auto",
+                      repeats=2)
     assert s["source"] == "calibrated" and s["device"] == "cuda"
     assert s["precision"] in ("fp32", "bf16") and isinstance(s["channels_last"], bool)
     assert s["optimizer"]["source"] == "measured" and isinstance(s["fused_adam"], bool)
