@@ -412,7 +412,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.limit_scale)
 
     dev = step_device(chk)
-    step_bench(chk, "bench_auto", [*SPEED_AUTO, "--no-env"], 150,
+    step_bench(chk, "bench_auto", [*SPEED_AUTO, "--no-env"], 180,
                "speed options auto, measured on the device")
     step_bench(chk, "bench_fp32", ["--max-envs", "2"], 120, "SB3 defaults (fp32), env steps/s for 1-2 envs")
     step_compare(chk, 120)
