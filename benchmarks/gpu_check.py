@@ -390,6 +390,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--budget", type=float, default=float(os.environ.get("GPU_CHECK_BUDGET", 420)),
                     help="seconds for all steps together (default 420)")
     ap.add_argument("--work", default=os.environ.get("GPU_CHECK_WORK", "/tmp/drivefx_gpu_check"))
+    ap.add_argument("--steps", default=os.environ.get("GPU_CHECK_STEPS"),
+                    help="comma-separated steps to run (default all; e.g. compare,ray to redo two)")
     ap.add_argument("--limit-scale", type=float, default=float(os.environ.get("GPU_CHECK_LIMIT_SCALE", 1)),
                     help="multiply every step's time limit and the budget (a slow or busy dry-run machine)")
     ap.add_argument("--results", default=os.environ.get("GPU_CHECK_RESULTS"),
@@ -404,6 +406,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
     os.environ["DRIVEFX_NO_PROGRESS"] = "1"
     os.environ["PYTHONUNBUFFERED"] = "1"
+    os.environ.setdefault("COLUMNS", "160")  # rich tables in the log, not cut at 80 columns
     if dry:  # the path CUDA takes: sam_msnet's torch ops (its C++ kernels are CPU-only)
         os.environ.setdefault("DRIVEFX_SAM_KERNEL", "torch")
     started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
@@ -411,16 +414,26 @@ def main(argv: list[str] | None = None) -> int:
     chk = Check(args.device, args.budget * args.limit_scale, work, work / "gpu_check.log",
                 args.limit_scale)
 
-    dev = step_device(chk)
-    step_bench(chk, "bench_auto", [*SPEED_AUTO, "--no-env"], 180,
-               "speed options auto, measured on the device")
-    step_bench(chk, "bench_fp32", ["--max-envs", "2"], 120, "SB3 defaults (fp32), env steps/s for 1-2 envs")
-    step_compare(chk, 120)
-    step_pytest(chk, 120)
     envs = ["--ppo-envs", "2", "--ppo-rollout", "16"] if dry else ["--ppo-envs", "8", "--ppo-rollout", "512"]
-    step_bench(chk, "bench_8envs", [*SPEED_AUTO, "--no-env", "--no-memory", *envs], 120,
-               "end-to-end PPO with 8 envs (SubprocVecEnv), auto settings (cached)")
-    step_ray(chk, 120)
+    steps = {
+        "bench_auto": lambda: step_bench(chk, "bench_auto", [*SPEED_AUTO, "--no-env"], 180,
+                                         "speed options auto, measured on the device"),
+        "bench_fp32": lambda: step_bench(chk, "bench_fp32", ["--max-envs", "2"], 120,
+                                         "SB3 defaults (fp32), env steps/s for 1-2 envs"),
+        "compare": lambda: step_compare(chk, 120),
+        "pytest": lambda: step_pytest(chk, 120),
+        "bench_8envs": lambda: step_bench(chk, "bench_8envs", [*SPEED_AUTO, "--no-env", "--no-memory", *envs],
+                                          120, "end-to-end PPO with 8 envs (SubprocVecEnv), auto settings"),
+        "ray": lambda: step_ray(chk, 120),
+    }
+    chosen = [s.strip() for s in args.steps.split(",") if s.strip()] if args.steps else list(steps)
+    unknown = sorted(set(chosen) - set(steps) - {"device"})
+    if unknown:
+        ap.error(f"unknown step(s) {', '.join(unknown)}; the steps are device, {', '.join(steps)}")
+    dev = step_device(chk)  # always: the report names the card
+    for name in chosen:
+        if name != "device":
+            steps[name]()
 
     info = dev.get("result") or {}
     card = "cpu-dry-run" if dry else slug(info.get("device_name") or "unknown-gpu")
