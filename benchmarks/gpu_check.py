@@ -370,9 +370,12 @@ def markdown(report: dict[str, Any]) -> str:
                       "| trial | state | device | speed | implementation | steps | train s |",
                       "|---|---|---|---|---|---:|---:|"]
             for t in trials:
+                impl = ", ".join(f"{k}={v}" for k, v in (t["implementation"] or {}).items()) or "-"
                 lines.append(f"| {t['trial']} | {t['state']}{': ' + t['error'] if t.get('error') else ''} | "
-                             f"{t['device'] or '-'} | {t['speed_label'] or '-'} | {t['implementation'] or '-'} | "
+                             f"{t['device'] or '-'} | {t['speed_label'] or '-'} | {impl} | "
                              f"{_fmt(t['timesteps'])} | {_fmt(t['train_seconds'], 1)} |")
+            if "report" in res:
+                lines += ["", f"Study report (`drivefx report`): {'written' if res['report'] else 'missing'}."]
     pyt = ((report.get("steps_by_name") or {}).get("pytest") or {}).get("result") or {}
     if pyt.get("summary"):
         lines += ["", f"tests/test_cuda_paths.py: {pyt['summary']}."]
