@@ -417,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
     chk = Check(args.device, args.budget * args.limit_scale, work, work / "gpu_check.log",
                 args.limit_scale)
 
-    envs = ["--ppo-envs", "2", "--ppo-rollout", "16"] if dry else ["--ppo-envs", "8", "--ppo-rollout", "512"]
+    envs = ["--ppo-envs", "2"] if dry else ["--ppo-envs", "8", "--ppo-rollout", "512"]
     steps = {
         "bench_auto": lambda: step_bench(chk, "bench_auto", [*SPEED_AUTO, "--no-env"], 180,
                                          "speed options auto, measured on the device"),
