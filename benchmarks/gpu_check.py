@@ -168,6 +168,33 @@ def read_json(path: Path) -> Any:
         return None
 
 
+def register_entry_points(site: Path) -> Path:
+    """drivefx's dist-info (console script and plugin entry points) and ``bin/drivefx`` in ``site``.
+
+    The fallback of gpu_check.sh where pip cannot build drivefx there (no
+    setuptools >= 68 in the image, say): with ``site`` and the checkout on
+    ``PYTHONPATH`` the plugins load through their entry points, as installed.
+    """
+    import tomllib
+
+    proj = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))["project"]
+    info = site / f"drivefx-{proj['version']}.dist-info"
+    info.mkdir(parents=True, exist_ok=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: drivefx\nVersion: {proj['version']}\n",
+                                   encoding="utf-8")
+    lines = ["[console_scripts]", *(f"{k} = {v}" for k, v in proj["scripts"].items())]
+    for group, entries in proj.get("entry-points", {}).items():
+        lines += ["", f"[{group}]", *(f"{k} = {v}" for k, v in entries.items())]
+    (info / "entry_points.txt").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    module, func = proj["scripts"]["drivefx"].split(":")
+    script = site / "bin" / "drivefx"
+    script.parent.mkdir(exist_ok=True)
+    script.write_text(f"#!{sys.executable}\nimport sys\nfrom {module} import {func}\nsys.exit({func}())\n",
+                      encoding="utf-8")
+    script.chmod(0o755)
+    return info
+
+
 # -- the steps -------------------------------------------------------------------------------
 
 
@@ -399,7 +426,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="multiply every step's time limit and the budget (a slow or busy dry-run machine)")
     ap.add_argument("--results", default=os.environ.get("GPU_CHECK_RESULTS"),
                     help="folder for gpu_check-<card>.json/.md (default benchmarks/results; dry run: --work)")
+    ap.add_argument("--register-entry-points", metavar="SITE",
+                    help="only write drivefx's entry points into SITE (gpu_check.sh's fallback), then exit")
     args = ap.parse_args(argv)
+    if args.register_entry_points:
+        print(f"gpu_check: wrote {register_entry_points(Path(args.register_entry_points))}")
+        return 0
     dry = args.device == "cpu"
     work = Path(args.work)
     shutil.rmtree(work, ignore_errors=True)

@@ -55,12 +55,13 @@ fi
 # drivefx itself, from this checkout, for its console script and plugin entry points
 log="$(mktemp)"
 if ! "${pip_target[@]}" --no-build-isolation . >"$log" 2>&1; then
-  cat "$log" >&2
-  echo "gpu_check: installing drivefx into $site failed" >&2
-  exit 1
+  tail -n 5 "$log" >&2
+  echo "gpu_check: pip could not install drivefx into $site; writing its entry points by hand" >&2
+  "$py" benchmarks/gpu_check.py --register-entry-points "$site" || exit 1
 fi
 rm -rf build ./*.egg-info "$log"
 echo "gpu_check: installed into $site in $((SECONDS - t0)) s"
-export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
+# the checkout after the installed copy: the fallback above installs no code
+export PYTHONPATH="$site:$root${PYTHONPATH:+:$PYTHONPATH}"
 export PATH="$site/bin:$PATH"
 exec "$py" benchmarks/gpu_check.py --device "$device" "$@"

@@ -86,3 +86,19 @@ def test_report_rows_ratios_and_study_cost():
     assert "1 env(s) 400" in md
     assert gpu_check.study_cost(rows[:3]) is None  # a backbone missing: no total
     assert gpu_check.slug("NVIDIA H100 80GB HBM3") == "nvidia-h100-80gb-hbm3"
+
+
+def test_entry_points_by_hand_match_pyproject(tmp_path):
+    """gpu_check.sh's fallback where pip cannot build drivefx: the same entry points, a working script."""
+    import tomllib
+
+    info = gpu_check.register_entry_points(tmp_path)
+    text = (info / "entry_points.txt").read_text()
+    proj = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    for name, target in proj["entry-points"]["drivefx"].items():
+        assert f"{name} = {target}" in text
+    assert "[console_scripts]\ndrivefx = drivefx_core.cli.main:cli" in text
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}:{REPO}"}
+    proc = subprocess.run([str(tmp_path / "bin" / "drivefx"), "--version"], capture_output=True,
+                          text=True, env=env, timeout=300)
+    assert proc.returncode == 0 and "drivefx" in proc.stdout, proc.stderr
