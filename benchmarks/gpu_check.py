@@ -126,7 +126,13 @@ class Check:
             timed_out = False
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
-            output, _ = proc.communicate()
+            try:
+                output, _ = proc.communicate(timeout=20)
+            except subprocess.TimeoutExpired as exc:  # a process of another session holds the pipe
+                partial = exc.output or ""
+                output = partial.decode(errors="replace") if isinstance(partial, bytes) else partial
+                proc.stdout.close()
+                proc.wait()
             timed_out = True
         seconds = time.monotonic() - t0
         self.log.write(output)
