@@ -47,6 +47,17 @@ def test_steps_are_recorded_ok_failed_timeout_and_not_run(tmp_path):
     assert "boom" in (tmp_path / "log").read_text()
 
 
+def test_a_killed_step_returns_even_if_another_session_holds_its_pipe(tmp_path):
+    """Ray starts its daemons in sessions of their own; they must not hang the check."""
+    chk = gpu_check.Check("cpu", budget=120, work=tmp_path, log_path=tmp_path / "log")
+    code = ("import subprocess, time; subprocess.Popen(['setsid', 'sleep', '40']); "
+            "print('started', flush=True); time.sleep(60)")
+    t0 = time.monotonic()
+    rec = chk.run("held", [sys.executable, "-c", code], 15)
+    assert time.monotonic() - t0 < 39  # before the grandchild's sleep ends
+    assert rec["status"] == "timeout"
+
+
 def _bench(label: str, ppo: dict[str, float], train: dict[str, float]) -> dict:
     return {
         "extractors": [{"extractor": k, "speed_label": label, "latency_ms": 1.0, "train_obs_per_s": v,
