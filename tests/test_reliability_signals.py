@@ -168,7 +168,7 @@ def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     out = tmp_path / "study"
     trial = out / "nature_cnn" / "seed_0"
     proc = _start(_args(out, 448, "--executor", "ray"))
-    _wait_training(proc, trial, past=128)
+    _wait_training(proc, trial, past=128, timeout=480)  # a Ray cluster starts first
     took, err = _stop(proc, signal.SIGTERM, group=False)
     assert took < STOP_WITHIN_S, (took, err)
     assert proc.returncode == 143, (proc.returncode, err)
@@ -198,7 +198,7 @@ def test_sigterm_to_a_ray_worker_marks_the_trial_and_ray_retries_it(tmp_path):
     seen: dict = {}
 
     def stopper():
-        deadline = time.time() + 240
+        deadline = time.time() + 480
         while time.time() < deadline:
             st = _status(trial)
             if st.get("phase") == "training" and int(st.get("timesteps") or 0) >= 128 \
