@@ -91,9 +91,9 @@ def test_summary_has_one_row_per_extractor_matching_trial_evaluations(study):
         assert row.survival_s_mean == pytest.approx(statistics.fmean(survival))
         assert row.crash_rate == pytest.approx(statistics.fmean(e["crash_rate"] for e in evs))
         assert row.off_road_rate == pytest.approx(statistics.fmean(e["off_road_rate"] for e in evs))
-        # 95% t-interval over the 2 seeds
-        half = t95(1) * statistics.stdev(returns) / 2**0.5
-        assert row.return_ci == pytest.approx((row.return_mean - half, row.return_mean + half))
+        # 2 seeds are too few for an interval (a t-interval would be 12.7 standard errors wide)
+        assert row.return_ci is None and row.survival_s_ci is None
+        assert "(n=2: too few seeds for an interval)" in md
         c = csv_rows[row.label]
         assert float(c["return_mean"]) == pytest.approx(statistics.fmean(returns))
         assert float(c["survival_s_mean"]) == pytest.approx(statistics.fmean(survival))
