@@ -227,3 +227,25 @@ def test_sigterm_to_a_ray_worker_marks_the_trial_and_ray_retries_it(tmp_path):
     assert seen["after"]["state"] == "interrupted" and "SystemExit" in seen["after"]["error"], seen
     st = _status(trial)
     assert results[0].state == "done" and st["attempts"] == 2 and st["resumed_from"] >= 128
+
+
+def test_sigterm_stops_parallel_jobs_started_from_a_background_shell(tmp_path):
+    """``--jobs 2`` run as ``cmd &`` from a script: its jobs ignore SIGINT (POSIX shells start
+    background jobs so), so a SIGTERM to the run must reach them as SIGTERM, at once."""
+    out = tmp_path / "study"
+    trials = [out / "nature_cnn" / f"seed_{s}" for s in (0, 1)]
+    args = _args(out, 1280, "--jobs", "2")
+    args[args.index("--seeds") + 1] = "2"
+    exe = Path(sys.executable).with_name("drivefx")
+    proc = subprocess.Popen(
+        [str(exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(),
+        start_new_session=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
+    )
+    for trial in trials:
+        _wait_training(proc, trial, past=128)
+    took, err = _stop(proc, signal.SIGTERM, group=False)
+    assert took < STOP_WITHIN_S, (took, err)
+    assert proc.returncode == 128 + signal.SIGTERM, (proc.returncode, err)
+    for trial in trials:
+        _check_interrupted(trial, "SIGTERM")
+    assert _no_process_left(proc.pid) == []

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core.errors import ConfigError
+from drivefx_core.interrupt import received, stop_on_signals
 from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
 from drivefx_core.trial import (
     CONFIG_FILE,
@@ -160,15 +161,24 @@ class LocalPoolExecutor:
 
 
 def _stop(procs: Any) -> None:
-    """Let the jobs stop on SIGINT (each trial records itself interrupted); SIGKILL after a grace period."""
+    """Stop the jobs like the run was stopped (each trial records itself interrupted).
+
+    A stop signal this process caught (SIGTERM, SIGHUP: ``kill``, ``timeout``, Slurm)
+    reached only this process: it is passed on to the jobs at once. A Ctrl-C on the
+    terminal reached the jobs already; they get a few seconds before SIGTERM. Jobs
+    still alive after a grace period are killed.
+    """
     procs = list(procs)
-    deadline = time.monotonic() + 5.0  # a Ctrl-C on the terminal reached them already
-    while any(p.poll() is None for p in procs) and time.monotonic() < deadline:
-        time.sleep(POLL_S)
+    if received() is None:
+        deadline = time.monotonic() + 5.0  # a Ctrl-C on the terminal reached them already
+        while any(p.poll() is None for p in procs) and time.monotonic() < deadline:
+            time.sleep(POLL_S)
     procs = [p for p in procs if p.poll() is None]
     for p in procs:
+        # SIGTERM, not SIGINT: a job started from a background shell job ignores SIGINT
+        # (POSIX shells start them so); every job handles SIGTERM like Ctrl-C
         with contextlib.suppress(OSError):
-            p.send_signal(signal.SIGINT)
+            p.send_signal(signal.SIGTERM)
     deadline = time.monotonic() + STOP_GRACE_S
     for p in procs:
         try:
@@ -202,7 +212,8 @@ def _job_main(argv: Sequence[str]) -> int:
 
     spec = json.loads(Path(spec_path).read_text(encoding="utf-8"))
     try:
-        res = run_trial(spec)
+        with stop_on_signals():
+            res = run_trial(spec)
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # outside run_trial's own net (it records failures inside a trial)

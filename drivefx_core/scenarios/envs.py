@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import warnings
 from collections.abc import Mapping
 from typing import Any, ClassVar
 
@@ -164,6 +165,14 @@ ACTION_TYPES = ("ContinuousAction", "DiscreteAction", "DiscreteMetaAction")
 #: largest observation side in pixels: a rollout stores n_steps x stack x W x H floats
 MAX_OBSERVATION_SIDE = 1024
 _MAX_DURATION_S = 86_400.0
+#: px per metre below which highway-env's VehicleGraphics draws nothing of a car (measured:
+#: no ego or opponent pixel at 1.45 px/m, the ego at 1.5; docs/scenarios.md)
+VEHICLES_VISIBLE_SCALING = 1.5
+
+
+class VehiclesInvisibleWarning(UserWarning):
+    """The observation's scaling is too small for highway-env to draw vehicles."""
+
 _MAX_FREQUENCY_HZ = 1000.0
 
 
@@ -193,6 +202,14 @@ def _check_values(scenario_name: str, config: Mapping[str, Any], action_types: t
     if "scaling" in obs:
         _positive_number("config['observation']['scaling']", obs["scaling"], 1000.0,
                          "pass pixels per metre, e.g. scaling=3.0")
+        if float(obs["scaling"]) < VEHICLES_VISIBLE_SCALING:
+            warnings.warn(
+                f"config['observation']['scaling']={obs['scaling']!r} px/m: below "
+                f"{VEHICLES_VISIBLE_SCALING} highway-env draws no vehicle at all (a 2 m wide car is "
+                f"under 3 px, and nothing of it reaches the image); the agent sees only the road. "
+                f"Use scaling >= {VEHICLES_VISIBLE_SCALING} unless that is what you want.",
+                VehiclesInvisibleWarning, stacklevel=4,
+            )
     weights = obs.get("weights")
     if weights is not None and (not isinstance(weights, list | tuple) or len(weights) != 3 or not all(
             isinstance(w, int | float) and not isinstance(w, bool) and math.isfinite(w) for w in weights)):
