@@ -3,6 +3,8 @@ default and protocol scalings draw them (a study once ran with a blind agent).""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -33,10 +35,8 @@ def test_from_the_threshold_on_the_ego_is_drawn(recwarn):
 
 
 def test_the_cpu_protocol_sees_vehicles():
-    import tomllib
-    from pathlib import Path
+    from drivefx_core.config import load_config
 
-    cfg = tomllib.loads((Path(__file__).parents[1] / "configs" / "paper-cpu.toml").read_text())
-    obs = cfg["env"]["config"]["observation"]
-    assert obs["scaling"] >= VEHICLES_VISIBLE_SCALING
-    assert np.isfinite(obs["scaling"])
+    cfg = load_config(Path(__file__).parents[1] / "configs" / "paper-cpu.toml")
+    scaling = cfg.env.config["observation"]["scaling"]
+    assert np.isfinite(scaling) and scaling >= VEHICLES_VISIBLE_SCALING
