@@ -140,19 +140,27 @@ def compatible_scenarios(scenario: str) -> list[str]:
     return [s.name for s in list_scenarios() if s.name != own.name and s.action_space == own.action_space]
 
 
+def check_action_space(trained_on: str, target: str, who: str = "the trial was",
+                       policy: str = "its policy") -> None:
+    """Refuse, in one line, a target scenario whose action space the policy was not trained for."""
+    from drivefx_core.scenarios import get_scenario
+
+    own, tgt = get_scenario(trained_on), get_scenario(target)
+    if tgt.action_space != own.action_space:
+        ok = ", ".join(compatible_scenarios(own.name)) or "none"
+        raise ConfigError(
+            f"scenario {tgt.name!r} has action space {tgt.action_space}, but {who} trained "
+            f"on {own.name!r} with {own.action_space}: {policy} cannot act there; "
+            f"use a scenario with the same action space ({ok})."
+        )
+
+
 def check_condition(trial: TrialRun, condition: Condition) -> None:
     """Refuse, in one line and before any episode, what cannot be evaluated (no env is made)."""
     from drivefx_core.scenarios import get_scenario
 
-    own = get_scenario(trial.scenario)
     target = get_scenario(condition.scenario or trial.scenario)
-    if target.action_space != own.action_space:
-        ok = ", ".join(compatible_scenarios(own.name)) or "none"
-        raise ConfigError(
-            f"scenario {target.name!r} has action space {target.action_space}, but the trial was "
-            f"trained on {own.name!r} with {own.action_space}: its policy cannot act there; "
-            f"use a scenario with the same action space ({ok})."
-        )
+    check_action_space(trial.scenario, target.name)
     for name, _ in condition.perturbations:
         P.check_supported(name, target.name)
 

@@ -47,6 +47,7 @@ from drivefx_core.robustness.conditions import (
     IN_DISTRIBUTION,
     Condition,
     TrialRun,
+    check_action_space,
     check_condition,
     compatible_scenarios,
     evaluate_trial,
@@ -124,16 +125,7 @@ def default_conditions(scenario: str, levels: Sequence[int] = (1, 2, 3),
 
 def check_condition_static(trial_scenario: str, target: str) -> None:
     """An incompatible target scenario is refused before anything loads."""
-    from drivefx_core.scenarios import get_scenario
-
-    own, tgt = get_scenario(trial_scenario), get_scenario(target)
-    if own.action_space != tgt.action_space:
-        ok = ", ".join(compatible_scenarios(own.name)) or "none"
-        raise ConfigError(
-            f"scenario {tgt.name!r} has action space {tgt.action_space}, but the study was trained "
-            f"on {own.name!r} with {own.action_space}: its policies cannot act there; use a scenario "
-            f"with the same action space ({ok})."
-        )
+    check_action_space(trial_scenario, target, "the study was", "its policies")
 
 
 def plan_robustness(
