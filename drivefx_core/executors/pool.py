@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core.errors import ConfigError
-from drivefx_core.interrupt import received, stop_on_signals
+from drivefx_core.interrupt import received
 from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
 from drivefx_core.trial import (
     CONFIG_FILE,
@@ -212,8 +212,7 @@ def _job_main(argv: Sequence[str]) -> int:
 
     spec = json.loads(Path(spec_path).read_text(encoding="utf-8"))
     try:
-        with stop_on_signals():
-            res = run_trial(spec)
+        res = run_trial(spec)  # handles SIGTERM/SIGHUP itself (drivefx_core.interrupt)
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # outside run_trial's own net (it records failures inside a trial)
