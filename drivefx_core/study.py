@@ -363,8 +363,11 @@ def plan_study(
     argv = list(command) if command is not None else command_line()
     specs: list[TrialSpec] = []
     total = len(arms) * len(seed_list)
-    for a in arms:
-        for s in seed_list:
+    # Seed by seed, not arm by arm: a study stopped part-way (or cut to a time budget)
+    # has every arm at the same number of seeds, give or take one, never one arm complete
+    # and another missing.
+    for s in seed_list:
+        for a in arms:
             specs.append(
                 make_trial_spec(
                     a.extractor, s, out_p / a.folder / f"seed_{s}", cfg,
