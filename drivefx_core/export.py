@@ -1,7 +1,8 @@
 """Copy a study's small files, the ones worth committing, to another folder (``drivefx export``).
 
-What is copied: the study's ``study.json``, ``summary.csv``/``.md``, ``baselines.json`` and
-its ``report/`` folder, and per trial the files that hold its settings and results
+What is copied: the study's ``study.json``, ``summary.csv``/``.md``, ``baselines.json``, its
+``report/`` folder, its ``robustness/`` folder (``drivefx robustness``: the matrix and every
+cell's evaluation, so the matrix can be recomputed and its report section rebuilt), and per trial the files that hold its settings and results
 (:data:`TRIAL_FILES`). Never models, checkpoints or TensorBoard events. The copy is a
 study folder: ``drivefx report DEST`` rebuilds the report from it alone (without models,
 so without episode GIFs and attention maps).
@@ -32,6 +33,8 @@ STUDY_FILES = ("study.json", "summary.csv", "summary.md", BASELINES_FILE)
 TRIAL_FILES = (CONFIG_FILE, VERSIONS_FILE, STATUS_FILE, COMMAND_FILE, EVALUATION_FILE, UNTRAINED_FILE,
                EVAL_CURVE_FILE, PROGRESS_FILE, ERROR_FILE)
 REPORT_DIR = "report"
+ROBUSTNESS_DIR = "robustness"  # drivefx_core.robustness.matrix.ROBUSTNESS_DIR (not imported: a lower layer)
+ROBUSTNESS_SUFFIXES = (".json", ".csv", ".png")
 
 
 def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: bool = True) -> list[Path]:
@@ -74,6 +77,10 @@ def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: b
         for p in sorted((src / REPORT_DIR).iterdir()):
             if p.is_file():
                 copy(Path(REPORT_DIR) / p.name)
+    if (src / ROBUSTNESS_DIR).is_dir():
+        for p in sorted((src / ROBUSTNESS_DIR).rglob("*")):
+            if p.is_file() and p.suffix in ROBUSTNESS_SUFFIXES:
+                copy(p.relative_to(src))
     return written
 
 

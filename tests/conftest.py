@@ -59,3 +59,28 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> s
     for n in needles:
         assert n in lines[0], (n, lines[0])
     return lines[0]
+
+
+@pytest.fixture(scope="session")
+def tiny_robust_study(tmp_path_factory):
+    """A tiny really trained study (tests/tiny_studies.py): its folder, report not built."""
+    from drivefx_core.study import compare
+    from tests.tiny_studies import EXTRACTORS, SEEDS, STEPS, overrides
+
+    out = tmp_path_factory.mktemp("robust") / "study"
+    compare(EXTRACTORS, steps=STEPS, seeds=SEEDS, scenario="paper", out=out, overrides=overrides())
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_robust_matrix(tiny_robust_study):
+    """The full robustness matrix of ``tiny_robust_study``: (plan, record, seconds it took)."""
+    import time
+
+    from drivefx_core.robustness.matrix import plan_robustness, run_robustness
+    from tests.tiny_studies import REPS
+
+    plan = plan_robustness(tiny_robust_study)
+    t0 = time.perf_counter()
+    record = run_robustness(plan, reps=REPS)
+    return plan, record, time.perf_counter() - t0

@@ -1,7 +1,7 @@
 """Robustness for real: a tiny trained study evaluated on other scenarios and under perturbations.
 
 One tiny study (nature_cnn and a narrow sam_msnet, 2 seeds, 128 steps, 64x64 frames,
-10 s episodes, 1 evaluation episode) is trained once for the module; its full
+10 s episodes, 1 evaluation episode) is trained once per test session (tests/tiny_studies.py, conftest.py); its full
 matrix (33 conditions) runs once. The perturbation checks
 run on real frames of the paper scenario.
 """
@@ -18,51 +18,22 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from drivefx_core.config import parse_value
 from drivefx_core.errors import ConfigError
 from drivefx_core.robustness import perturbations as P
 from drivefx_core.robustness.conditions import Condition, evaluate_run_under, load_trial
 from drivefx_core.robustness.matrix import cell_path, plan_robustness, run_robustness
 from drivefx_core.scenarios import make_env
-from drivefx_core.study import compare
-
-SETS = [
-    "ppo.n_steps=64",
-    "ppo.n_epochs=2",
-    "eval.episodes=1",
-    "eval.freq=0",
-    "env.config.duration=10",
-    "env.config.observation.observation_shape=[64, 64]",
-    "train.checkpoint_freq=64",
-    "train.torch_threads=1",
-    "extractor.features_dim=32",
-    "extractors.sam_msnet.widths=[4, 8, 8]",
-    "extractors.sam_msnet.hidden=[32]",
-]
-STEPS = 128
-EXTRACTORS = ["nature_cnn", "sam_msnet"]
-SEEDS = 2
-REPS = 200
-N_CONDITIONS = 1 + 2 + 3 * len(P.PERTURBATIONS)  # in-distribution, highway, merge, 10 x 3 levels
-
-
-def _overrides() -> dict:
-    return {k: parse_value(v) for k, _, v in (s.partition("=") for s in SETS)}
+from tests.tiny_studies import EXTRACTORS, N_CONDITIONS, REPS, SEEDS, SETS, STEPS
 
 
 @pytest.fixture(scope="module")
-def study(tmp_path_factory):
-    out = tmp_path_factory.mktemp("robust") / "study"
-    compare(EXTRACTORS, steps=STEPS, seeds=SEEDS, scenario="paper", out=out, overrides=_overrides())
-    return out
+def study(tiny_robust_study):
+    return tiny_robust_study
 
 
 @pytest.fixture(scope="module")
-def matrix(study):
-    plan = plan_robustness(study)
-    t0 = time.perf_counter()
-    record = run_robustness(plan, reps=REPS)
-    return plan, record, time.perf_counter() - t0
+def matrix(tiny_robust_matrix):
+    return tiny_robust_matrix
 
 
 def _cli():
@@ -327,3 +298,18 @@ def test_report_has_a_robustness_section_and_compare_opts_in(study, matrix):
     assert res.exit_code == 0, res.output
     assert f"Cells: 0 computed, {2 * SEEDS * N_CONDITIONS} reused" in res.output
     assert "scenario=highway" in res.output
+
+
+def test_export_carries_the_matrix_and_the_report_rebuilds_it(study, matrix, tmp_path):
+    from drivefx_core.export import export_study
+    from drivefx_core.report import build_report
+
+    dest = tmp_path / "exported"
+    files = {p.relative_to(dest).as_posix() for p in export_study(study, dest, report=False)}
+    assert {"robustness/matrix.json", "robustness/matrix.csv", "robustness/perturbations.png"} <= files
+    n_cells = sum(1 for f in files if f.startswith("robustness/cells/"))
+    assert n_cells == len(list((study / "robustness" / "cells").rglob("*.json"))) > 0
+    assert not any(f.endswith(".zip") for f in files)  # never a model
+    build_report(dest, media=False, reps=REPS, latency_reps=1)
+    md = (dest / "report" / "report.md").read_text()
+    assert "## Robustness" in md and "robustness_heatmap.png" in md

@@ -1,0 +1,89 @@
+"""docs/results.md is generated from the committed study: its blocks, their update, and the check.
+
+The tiny study is the session's shared trained one (tests/tiny_studies.py) with its
+robustness matrix; the last test holds the committed page to the committed study.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from drivefx_core.report import build_report
+from drivefx_core.report.results_page import BLOCKS, render_blocks, stale_blocks, update_page
+from tests.tiny_studies import EXTRACTORS, REPS
+
+REPO = Path(__file__).resolve().parents[1]
+PAGE = REPO / "docs" / "results.md"
+COMMITTED = REPO / "results" / "paper-cpu"
+
+
+@pytest.fixture(scope="module")
+def reported(tiny_robust_study, tiny_robust_matrix):
+    build_report(tiny_robust_study, media=False, reps=REPS, latency_reps=1)
+    return tiny_robust_study
+
+
+def test_every_block_is_computed_from_the_study_files(reported):
+    blocks = render_blocks(reported)
+    assert set(blocks) == set(BLOCKS)
+    rep = json.loads((reported / "report" / "report.json").read_text())
+    for arm in EXTRACTORS:  # the ranking shows each arm's IQM survival exactly as report.json has it
+        iqm = rep["metrics"]["survival_s"]["arms"][arm]["iqm"]
+        lo, hi = iqm["ci95"]
+        assert f"`{arm}` | 2 | {iqm['value']:,.2f} [{lo:,.2f}, {hi:,.2f}]" in blocks["ranking"]
+    assert "untrained nature_cnn" in blocks["baselines"] and "lane keeper" in blocks["baselines"]
+    assert "`sam_msnet` vs `nature_cnn`" in blocks["improvement"]
+    assert "`nature_cnn` vs `sam_msnet`" in blocks["power"]
+    assert "sam_msnet` learns best from scratch, in survival" in blocks["verdict"]
+    matrix = json.loads((reported / "robustness" / "matrix.json").read_text())
+    for c in matrix["conditions"]:
+        assert f"`{c['id']}`" in blocks["robustness"]
+    assert "Mean drop over every perturbation at level 3" in blocks["robustness"]
+
+
+def test_update_then_check_and_a_hand_edit_is_caught(reported, tmp_path):
+    page = tmp_path / "results.md"
+    shutil.copy(PAGE, page)
+    assert set(update_page(page, reported)) <= set(BLOCKS)
+    assert stale_blocks(page, reported) == []
+    assert update_page(page, reported) == []  # a second run changes nothing
+    text = page.read_text()
+    start = text.index("<!-- drivefx:begin ranking -->")
+    edited = text[:start] + text[start:].replace("| 1 |", "| 7 |", 1)
+    page.write_text(edited)
+    assert stale_blocks(page, reported) == ["ranking"]
+    cmd = [sys.executable, "-m", "drivefx_core.report.results_page", str(reported), str(page), "--check"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 1 and "ranking" in proc.stderr and "Traceback" not in proc.stderr
+    assert subprocess.run(cmd[:-1], capture_output=True, text=True).returncode == 0
+    assert subprocess.run(cmd, capture_output=True, text=True).returncode == 0
+
+
+def test_a_folder_without_a_report_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "drivefx_core.report.results_page", str(tmp_path),
+                           str(PAGE), "--check"], capture_output=True, text=True)
+    assert proc.returncode == 2 and "drivefx report" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_the_committed_page_equals_the_committed_study():
+    assert (COMMITTED / "study.json").is_file(), "results/paper-cpu is the committed results study"
+    assert stale_blocks(PAGE, COMMITTED) == [], (
+        "docs/results.md is out of date: python -m drivefx_core.report.results_page results/paper-cpu docs/results.md")
+
+
+def test_the_committed_report_rebuilds_from_the_committed_files(tmp_path):
+    """`drivefx report results/paper-cpu` from the small files alone gives the committed statistics."""
+    copy = tmp_path / "paper-cpu"
+    shutil.copytree(COMMITTED, copy, ignore=shutil.ignore_patterns("report"))
+    build_report(copy, media=False, latency_reps=1)
+    old = json.loads((COMMITTED / "report" / "report.json").read_text())
+    new = json.loads((copy / "report" / "report.json").read_text())
+    for key in ("metrics", "baselines", "seed_power", "trials"):
+        assert new[key] == old[key], key
