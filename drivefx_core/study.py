@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from drivefx_core import studylock
 from drivefx_core.baselines import LABELS as SCRIPTED_LABELS
 from drivefx_core.baselines import UNTRAINED_FILE, paired_improvement, read_baselines
 from drivefx_core.config import (
@@ -274,6 +275,18 @@ def _observation_space(config: Config) -> Any:
         env.close()
 
 
+def check_memory(config: Config, obs_space: Any, trials: int = 1) -> None:
+    """Refuse, in one line, a trial (or ``study.jobs`` trials at once) this machine cannot hold."""
+    from drivefx_core.executors.pool import resolve_jobs
+    from drivefx_core.memory import check_trial_fits
+
+    jobs = config.study.jobs
+    at_once = min(max(1, int(trials)), resolve_jobs("auto" if jobs == 0 else jobs, config.train.n_envs))
+    check_trial_fits(tuple(obs_space.shape), n_envs=config.train.n_envs, n_steps=config.ppo.n_steps,
+                     batch_size=config.ppo.batch_size, jobs=at_once,
+                     itemsize=getattr(getattr(obs_space, "dtype", None), "itemsize", 1))
+
+
 def default_study_dir(config: Config) -> Path:
     """``studies/<scenario>_<steps>`` (``-pretrained`` appended for pretrained studies)."""
     suffix = "-pretrained" if config.study.pretrained else ""
@@ -336,6 +349,7 @@ def plan_study(
                     f"extractors.{n}: unknown extractor {n!r}.{did_you_mean(n, registry.names())}"
                 ) from None
     obs_space = _observation_space(cfg)
+    check_memory(cfg, obs_space, trials=len(names) * cfg.study.seeds)
     if out is None:
         out = default_study_dir(cfg)
     out_p = Path(out).expanduser()
@@ -429,7 +443,7 @@ def _check_existing_study(plan: StudyPlan) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"output folder {str(out)!r} is a file, not a folder; pass a folder path with --out.")
     lock = read_json(out / LOCK_FILE)
-    if isinstance(lock, dict) and lock.get("pid") != os.getpid() and _lock_holder_alive(lock):
+    if isinstance(lock, dict) and lock.get("pid") != os.getpid() and _lock_holder_alive(lock, out / LOCK_FILE):
         raise ConfigError(
             f"study {str(out)!r} is being run by another drivefx process (pid {lock['pid']}); "
             "wait for it or stop it first."
@@ -506,7 +520,7 @@ def _recover_study_record(plan: StudyPlan) -> None:
     )
 
 
-def _lock_holder_alive(lock: Mapping[str, Any]) -> bool:
+def _lock_holder_alive(lock: Mapping[str, Any], path: Path) -> bool:
     """The drivefx run that wrote ``lock`` still runs (same host, pid and start time).
 
     A pid alone is not enough: after a crash or a reboot the system gives it to
@@ -518,15 +532,12 @@ def _lock_holder_alive(lock: Mapping[str, Any]) -> bool:
         return False
     if lock.get("host") != _host() or not pid_alive(pid):
         return False
+    if lock.get("flock") and (held := studylock.is_held(path)) is not None:
+        return held  # the run holds it while it runs: the kernel's answer, whatever the pid
     started, now = lock.get("started"), process_start(pid)
-    if started is not None and now is not None:
-        return str(started) == now
-    try:  # a lock without a start time: at least the program must be Python (drivefx)
-        with open(f"/proc/{pid}/cmdline", "rb") as fh:
-            cmd = fh.read()
-    except OSError:
-        return True  # no /proc here: trust the pid
-    return b"python" in cmd or b"drivefx" in cmd
+    if started is not None and now is not None and str(started) != now:
+        return False  # the pid was given to another process
+    return studylock.runs_drivefx(pid) is not False  # an older lock: the program must be drivefx
 
 
 def _host() -> str:
@@ -585,10 +596,12 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
 def _study_lock(out: Path):
     path = out / LOCK_FILE
     atomic_write_json(path, {"pid": os.getpid(), "host": _host(), "since": now_iso(),
-                             "started": process_start(os.getpid())})
+                             "started": process_start(os.getpid()), "flock": studylock.fcntl is not None})
+    fd = studylock.hold(path)  # held until the run ends, however it ends
     try:
         yield
     finally:
+        studylock.release(fd)
         with contextlib.suppress(OSError):
             lock = read_json(path) or {}
             if lock.get("pid") == os.getpid():
@@ -726,6 +739,7 @@ def plan_train(
     name = get_registry().get(extractor).name
     kwargs = cfg.extractor_kwargs(name)
     obs_space = _observation_space(cfg)
+    check_memory(cfg, obs_space)
     validate_extractor(name, kwargs, cfg, obs_space)
     pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
     if out is None:

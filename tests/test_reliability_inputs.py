@@ -60,7 +60,8 @@ def _one_line_error(res, *needles: str) -> str:
         ("env.config.duration=abc", ["config['duration']='abc'"]),
         ("env.config.observation.observation_shape=[64]", ["observation_shape", "two integers"]),
         ("env.config.observation.observation_shape=64", ["observation_shape", "two integers"]),
-        ("env.config.observation.observation_shape=[100000, 100000]", ["[8, 1024]"]),
+        ("env.config.observation.observation_shape=[4, 64]", ["at least 8 pixels"]),
+        ("env.config.observation.observation_shape=[100000, 100000]", ["needs about", "GiB free"]),
         ("env.config.action.type=DiscreteMetaAction", ["not supported by scenario 'paper'",
                                                        "ContinuousAction"]),
         ("env.config.action.type=Banana", ["'Banana' is not supported"]),
@@ -89,10 +90,10 @@ def test_yaml_errors_say_where(tmp_path):
 
 
 @pytest.mark.parametrize(("args", "needle"), [
-    (["--stack", "0"], "--stack must be an integer in [1, 64]"),
-    (["--stack", "-2"], "--stack must be an integer in [1, 64]"),
-    (["--size", "100000"], "--size must be an integer in [8, 1024]"),
-    (["--size", "2"], "--size must be an integer in [8, 1024]"),
+    (["--stack", "0"], "--stack must be a positive integer"),
+    (["--stack", "-2"], "--stack must be a positive integer"),
+    (["--size", "100000"], "--stack 1 --size 100000 needs about"),  # test_reliability_memory.py
+    (["--size", "2"], "--size must be an integer of at least 8 pixels"),
 ])
 def test_describe_sizes_are_bounded(args, needle):
     _one_line_error(_invoke("describe", "nature_cnn", *args), needle)
@@ -178,35 +179,58 @@ def test_bad_weight_files_are_found_at_planning(tmp_path, kind):
     assert not out.exists() or not any(out.rglob("status.json"))  # found before any trial
 
 
+_HOLD_LOCK = """
+import sys, time
+from pathlib import Path
+from drivefx_core.study import _study_lock
+with _study_lock(Path(sys.argv[1])):
+    print("held", flush=True)
+    time.sleep(120)
+"""
+
+
 def test_a_lock_of_a_pid_that_is_not_the_run_does_not_block(tmp_path):
-    from drivefx_core.provenance import atomic_write_json
+    """Only a live drivefx run locks a study: not any live pid, not any live Python."""
+    from drivefx_core.errors import ConfigError
+    from drivefx_core.provenance import atomic_write_json, process_start
     from drivefx_core.study import LOCK_FILE, _host, plan_study, write_study_record
 
     out = tmp_path / "s"
     write_study_record(plan_study(["nature_cnn"], steps=64, seeds=1, out=out, sets=TINY))
-    other = subprocess.Popen(["sleep", "60"])  # alive, on this host, and not drivefx
+
+    def plan():
+        return plan_study(["nature_cnn"], steps=64, seeds=1, out=out, sets=TINY)
+
+    others = [subprocess.Popen(["sleep", "120"]),  # alive, on this host, and not drivefx
+              subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])]  # Python, not drivefx
     try:
-        for lock in ({"pid": other.pid, "host": _host()},  # an older lock: no start time
-                     {"pid": other.pid, "host": _host(), "started": "1"}):  # a reused pid
-            atomic_write_json(out / LOCK_FILE, lock)
-            plan_study(["nature_cnn"], steps=64, seeds=1, out=out, sets=TINY)  # not refused
-        # the lock of a live drivefx run still refuses
-        me = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+        for other in others:
+            for lock in ({"pid": other.pid, "host": _host()},  # an older lock: no start time
+                         {"pid": other.pid, "host": _host(), "started": "1"},  # a reused pid
+                         {"pid": other.pid, "host": _host(), "started": process_start(other.pid)},
+                         {"pid": other.pid, "host": _host(), "started": process_start(other.pid),
+                          "flock": True}):  # a lock no run holds
+                atomic_write_json(out / LOCK_FILE, lock)
+                plan()  # not refused
+        # a live drivefx run holding the lock still refuses, whatever pid the file names
+        holder = subprocess.Popen([sys.executable, "-c", _HOLD_LOCK, str(out)], stdout=subprocess.PIPE,
+                                  text=True)
         try:
-            from drivefx_core.provenance import process_start
-
-            atomic_write_json(out / LOCK_FILE, {"pid": me.pid, "host": _host(),
-                                                "started": process_start(me.pid)})
-            from drivefx_core.errors import ConfigError
-
-            with pytest.raises(ConfigError, match="being run by another drivefx process"):
-                plan_study(["nature_cnn"], steps=64, seeds=1, out=out, sets=TINY)
+            assert holder.stdout.readline().strip() == "held"
+            with pytest.raises(ConfigError, match=f"being run by another drivefx process \\(pid {holder.pid}\\)"):
+                plan()
+            lock = json.loads((out / LOCK_FILE).read_text())
+            assert lock["pid"] == holder.pid and lock["flock"] is True
         finally:
-            me.kill()
-            me.wait()
+            holder.kill()
+            holder.wait()
+        # killed (SIGKILL: no cleanup), its lock file stays and no longer blocks
+        assert (out / LOCK_FILE).exists()
+        plan()
     finally:
-        other.kill()
-        other.wait()
+        for other in others:
+            other.kill()
+            other.wait()
 
 
 @pytest.fixture

@@ -19,17 +19,22 @@ from drivefx_core.registry import get_registry
 from drivefx_core.spec import ExtractorSpec
 from drivefx_core.weights import candidate_files
 
-#: what ``describe`` accepts: drivefx observations are at most this large (scenarios/envs.py)
-MAX_STACK = 64
-MAX_SIZE = 1024
+#: what ``describe`` accepts: at least one frame of 8x8 px; the largest is what memory holds
+MIN_SIZE = 8
 
 
 def _check_input(stack: int, size: int) -> None:
-    """Bounded sizes: ``--size 100000`` would take all memory before failing."""
-    if not 1 <= stack <= MAX_STACK:
-        raise ConfigError(f"--stack must be an integer in [1, {MAX_STACK}] (frames per observation), got {stack}.")
-    if not 8 <= size <= MAX_SIZE:
-        raise ConfigError(f"--size must be an integer in [8, {MAX_SIZE}] pixels, got {size}.")
+    """Sizes this machine can hold: ``--size 100000`` would take all memory before failing."""
+    from drivefx_core.memory import check_fits, forward_bytes
+
+    if stack < 1:
+        raise ConfigError(f"--stack must be a positive integer (frames per observation), got {stack}.")
+    if size < MIN_SIZE:
+        raise ConfigError(f"--size must be an integer of at least {MIN_SIZE} pixels, got {size}.")
+    # the observation space's bounds and sample (uint8), then a float32 forward pass
+    check_fits(f"describe --stack {stack} --size {size}",
+               3 * stack * size * size + forward_bytes((stack, size, size)),
+               "pass a smaller --size or --stack")
 
 
 def _space(stack: int, size: int) -> gym.spaces.Box:

@@ -24,7 +24,7 @@ import copy
 import math
 import os
 import warnings
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
@@ -162,8 +162,8 @@ def _merge_config(scenario_name: str, base_keys: set[str], stack_size: Any, over
 
 #: highway-env action types a drivefx scenario can drive with (PPO handles Box and Discrete).
 ACTION_TYPES = ("ContinuousAction", "DiscreteAction", "DiscreteMetaAction")
-#: largest observation side in pixels: a rollout stores n_steps x stack x W x H floats
-MAX_OBSERVATION_SIDE = 1024
+#: smallest observation side in pixels (the largest is what memory holds: drivefx_core.memory)
+MIN_OBSERVATION_SIDE = 8
 _MAX_DURATION_S = 86_400.0
 #: px per metre below which highway-env's VehicleGraphics draws nothing of a car (measured:
 #: no ego or opponent pixel at 1.45 px/m, the ego at 1.5; docs/scenarios.md)
@@ -182,6 +182,15 @@ def _positive_number(what: str, value: Any, upper: float, fix: str) -> None:
         raise ConfigError(f"{what}={value!r} is not valid: it must be a number in (0, {upper:g}]; {fix}.")
 
 
+def _check_frames_fit(stack: Any, shape: Sequence[int]) -> None:
+    """Refuse frames this machine cannot hold, before highway-env allocates them."""
+    from drivefx_core.memory import check_env_fits
+
+    w, h = (int(x) for x in shape)
+    check_env_fits((int(stack), w, h),
+                   what=f"observation_shape={[w, h]} with stack_size={int(stack)}")
+
+
 def _check_values(scenario_name: str, config: Mapping[str, Any], action_types: tuple[str, ...]) -> None:
     """The values highway-env would crash on (or run with, meaninglessly), as one-line errors."""
     _positive_number("config['duration']", config.get("duration"), _MAX_DURATION_S,
@@ -192,13 +201,14 @@ def _check_values(scenario_name: str, config: Mapping[str, Any], action_types: t
     obs = config["observation"]
     shape = obs.get("observation_shape")
     if not isinstance(shape, list | tuple) or len(shape) != 2 or not all(
-        isinstance(x, int | np.integer) and not isinstance(x, bool) and 8 <= x <= MAX_OBSERVATION_SIDE
+        isinstance(x, int | np.integer) and not isinstance(x, bool) and x >= MIN_OBSERVATION_SIDE
         for x in shape
     ):
         raise ConfigError(
             f"config['observation']['observation_shape']={shape!r} is not valid: it must be two "
-            f"integers [W, H] in [8, {MAX_OBSERVATION_SIDE}] pixels; pass e.g. [64, 64]."
+            f"integers [W, H] of at least {MIN_OBSERVATION_SIDE} pixels; pass e.g. [64, 64]."
         )
+    _check_frames_fit(obs.get("stack_size", 1), shape)
     if "scaling" in obs:
         _positive_number("config['observation']['scaling']", obs["scaling"], 1000.0,
                          "pass pixels per metre, e.g. scaling=3.0")
