@@ -182,10 +182,12 @@ def ensure_baselines(study: str | Path, log: Any = None) -> dict[str, Any]:
     settings = baseline_settings(config)
     fp = fingerprint(settings)
     path = study / BASELINES_FILE
-    cache = read_json(path) or {}
-    if cache.get("settings_fingerprint") != fp:
-        cache = {}
-    runs: dict[str, dict[str, Any]] = dict(cache.get("runs") or {})
+    cache = read_json(path)
+    if not isinstance(cache, dict) or cache.get("settings_fingerprint") != fp \
+            or not isinstance(cache.get("runs") or {}, dict):
+        cache = {}  # damaged or from other settings: computed again (a cache, nothing is lost)
+    runs: dict[str, dict[str, Any]] = {k: v for k, v in (cache.get("runs") or {}).items()
+                                       if isinstance(v, dict)}
     wanted = [("random", int(s)) for s in record.get("seeds", [])] + [("lane_keeper", 0)]
     for name, seed in wanted:
         key = f"{name}/{seed}"
@@ -206,11 +208,13 @@ def ensure_baselines(study: str | Path, log: Any = None) -> dict[str, Any]:
 
 def read_baselines(study: str | Path) -> dict[str, dict[int, dict[str, Any]]]:
     """Scripted baselines cached in the study: name -> {seed: evaluation dict} (no computing)."""
-    cache = read_json(Path(study) / BASELINES_FILE) or {}
+    cache = read_json(Path(study) / BASELINES_FILE)
+    runs = cache.get("runs") if isinstance(cache, dict) else None
     out: dict[str, dict[int, dict[str, Any]]] = {}
-    for key, ev in (cache.get("runs") or {}).items():
-        name, _, seed = key.partition("/")
-        out.setdefault(name, {})[int(seed)] = ev
+    for key, ev in (runs.items() if isinstance(runs, dict) else ()):
+        name, _, seed = str(key).partition("/")
+        if seed.isdigit() and isinstance(ev, dict):  # a damaged cache entry is computed again
+            out.setdefault(name, {})[int(seed)] = ev
     return out
 
 

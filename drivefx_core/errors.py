@@ -76,6 +76,22 @@ def disk_full_message(exc: OSError, where: str) -> str:
     )
 
 
+def file_in_the_way(exc: OSError) -> str | None:
+    """One line for a path of the wrong kind (a folder where a file goes, or the reverse), or ``None``.
+
+    Someone (or a crash) left a folder named like a file drivefx writes, or a file named
+    like one of its folders: nothing to debug, only something to move.
+    """
+    if not isinstance(exc, IsADirectoryError | NotADirectoryError | FileExistsError):
+        return None
+    paths = [p for p in (exc.filename, getattr(exc, "filename2", None)) if p]
+    where = f" ({' -> '.join(str(p) for p in paths)})" if paths else ""
+    return (
+        f"{exc.strerror or type(exc).__name__}{where}: a file or folder is in the way of one drivefx "
+        "writes; move it away and rerun the same command (finished trials are kept)."
+    )
+
+
 def did_you_mean(name: str, choices: Iterable[str], n: int = 3) -> str:
     """Return ``" Did you mean: a, b?"`` for close matches of ``name``, or ``""``."""
     matches = difflib.get_close_matches(name, list(choices), n=n, cutoff=0.5)

@@ -109,6 +109,58 @@ def evaluation_problem(record: Any) -> str | None:
     return None
 
 
+#: ``status.json`` fields the code reads as numbers, lists or tables (a wrong type used to crash)
+_STATUS_TYPES: dict[str, tuple[type, ...]] = {
+    "state": (str,), "phase": (str,), "checksums": (dict,), "attempts": (int,), "timesteps": (int,),
+    "target_steps": (int,), "resumed_from": (int,), "train_seconds": (int, float),
+    "eval_seconds": (int, float), "trained": (bool,), "fingerprint": (str,),
+}
+#: ``study.json`` fields read as lists or tables, and what their items must be
+_STUDY_TYPES: dict[str, type] = {"arms": list, "trials": list, "seeds": list, "notices": list,
+                                 "commands": list, "settings": dict}
+
+
+def _wrong_type(record: dict[str, Any], types: dict[str, Any]) -> str | None:
+    for key, kind in types.items():
+        value = record.get(key)
+        if value is None:
+            continue
+        if not isinstance(value, kind) or (isinstance(value, bool) and bool not in
+                                           (kind if isinstance(kind, tuple) else (kind,))):
+            return f"{key} is {type(value).__name__} {value!r:.40}"
+    return None
+
+
+def status_problem(record: Any) -> str | None:
+    """Why a parsed ``status.json`` cannot be used, or ``None``."""
+    if not isinstance(record, dict):
+        return "not a status record"
+    wrong = _wrong_type(record, _STATUS_TYPES)
+    return f"not a status record ({wrong})" if wrong else None
+
+
+def usable_status(record: Any) -> dict[str, Any]:
+    """A parsed ``status.json`` that the code can read, or ``{}`` (a damaged one starts afresh)."""
+    return record if status_problem(record) is None else {}
+
+
+def study_record_problem(record: Any) -> str | None:
+    """Why a parsed ``study.json`` cannot be used, or ``None`` (then it is rebuilt from the trials)."""
+    if not isinstance(record, dict):
+        return "not a study record"
+    wrong = _wrong_type(record, _STUDY_TYPES)
+    if wrong:
+        return f"not a study record ({wrong})"
+    if not all(isinstance(a, dict) and isinstance(a.get("label"), str) for a in record.get("arms") or []):
+        return "not a study record (an arm without a label)"
+    if not all(isinstance(t, dict) and isinstance(t.get("label"), str) and isinstance(t.get("seed"), int)
+               and isinstance(t.get("folder"), str) for t in record.get("trials") or []):
+        return "not a study record (a trial without label, seed or folder)"
+    if not all(isinstance(x, int) and not isinstance(x, bool) for x in record.get("seeds") or []):
+        return "not a study record (seeds are not integers)"
+    return None
+
+
 @dataclass
 class TrialCheck:
     """What :func:`check_trial` found in a trial folder."""
@@ -155,8 +207,8 @@ def check_trial(folder: str | os.PathLike) -> TrialCheck:
     """Check a trial folder's finished state (cheap: hashes, no torch)."""
     folder = Path(folder)
     status, status_why = read_json_file(folder / "status.json")
-    if status is not None and not isinstance(status, dict):
-        status, status_why = None, "not a status record"
+    if status is not None and (wrong := status_problem(status)):
+        status, status_why = None, wrong
     record, ev_why = read_json_file(folder / "evaluation.json")
     if ev_why is None:
         ev_why = evaluation_problem(record)
@@ -206,8 +258,7 @@ def move_aside(folder: Path, name: str) -> Path | None:
 def rebuilt_status(check: TrialCheck, spec_fingerprint: str, target_steps: int) -> dict[str, Any]:
     """A ``status.json`` for a finished trial whose status was lost, from what survived."""
     ev = check.evaluation or {}
-    old = read_json(check.folder / "status.json")
-    old = old if isinstance(old, dict) else {}
+    old = usable_status(read_json(check.folder / "status.json"))
     model = check.folder / "model.zip"
     steps = ev.get("timesteps") or model_timesteps(model) or target_steps
     return {
@@ -244,4 +295,7 @@ __all__ = [
     "read_json_file",
     "rebuilt_status",
     "sha256_file",
+    "status_problem",
+    "study_record_problem",
+    "usable_status",
 ]

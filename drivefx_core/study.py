@@ -57,7 +57,7 @@ from drivefx_core.errors import (
     disk_full_message,
 )
 from drivefx_core.evaluation import Evaluation, env_options
-from drivefx_core.integrity import check_trial
+from drivefx_core.integrity import check_trial, study_record_problem
 from drivefx_core.interrupt import stop_on_signals
 from drivefx_core.provenance import (
     atomic_write_json,
@@ -400,7 +400,7 @@ def plan_study(
 def _recorded_speed_decisions(out: Path) -> dict[str, dict[str, Any]]:
     """The per-arm speed decisions an existing study.json holds (label -> decision)."""
     old = read_json(out / STUDY_FILE) if out.is_dir() else None
-    if not isinstance(old, dict):
+    if study_record_problem(old):
         return {}
     return {a["label"]: a["speed_decision"] for a in old.get("arms", [])
             if isinstance(a, dict) and a.get("speed_decision") and "label" in a}
@@ -449,7 +449,7 @@ def _check_existing_study(plan: StudyPlan) -> None:
             "wait for it or stop it first."
         )
     old = read_json(out / STUDY_FILE)
-    if old is not None and not isinstance(old, dict):
+    if old is not None and study_record_problem(old):
         old = None
     if old is None and ((out / STUDY_FILE).exists() or any(out.glob("*/seed_*/status.json"))):
         _recover_study_record(plan)  # damaged or deleted: the trial folders say what it held
@@ -490,7 +490,7 @@ def _recover_study_record(plan: StudyPlan) -> None:
     for cfg_path in sorted(out.glob("*/seed_*/config.json")):
         meta = read_json(cfg_path)
         folder = str(cfg_path.parent.relative_to(out))
-        if not isinstance(meta, dict) or "settings" not in meta:
+        if not isinstance(meta, dict) or not isinstance(meta.get("settings"), dict):
             continue  # a damaged trial config: check_trial_folder judges the planned ones
         kwargs = plan.config.extractor_kwargs(meta.get("extractor", ""),
                                               pretrained=True if meta.get("pretrained") else None)
@@ -553,7 +553,7 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
     """Create or extend ``study.json`` (arms, seeds and trials are the union over runs)."""
     path = plan.out / STUDY_FILE
     old = read_json(path)
-    if not isinstance(old, dict):
+    if study_record_problem(old):
         if path.exists():  # damaged (plan_study checked the trial folders): keep it aside
             from drivefx_core.integrity import move_aside
 
@@ -994,7 +994,7 @@ def summarize(out: str | os.PathLike) -> Summary:
     """The summary of the study in ``out``, read from its trial folders."""
     out = Path(out)
     study = read_json(out / STUDY_FILE)
-    if study is None:
+    if study is None or study_record_problem(study):
         raise ConfigError(f"{str(out)!r} is not a study folder (no readable study.json).")
     rows: list[SummaryRow] = []
     baselines: list[SummaryRow] = []

@@ -46,7 +46,13 @@ from drivefx_core.errors import (
     disk_full_message,
 )
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
-from drivefx_core.integrity import check_trial, move_aside, rebuilt_status, sha256_file
+from drivefx_core.integrity import (
+    check_trial,
+    move_aside,
+    rebuilt_status,
+    sha256_file,
+    usable_status,
+)
 from drivefx_core.interrupt import Interrupted, stop_on_signals
 from drivefx_core.interrupt import describe as describe_interrupt
 from drivefx_core.interrupt import received as received_signal
@@ -222,11 +228,22 @@ def read_result(folder: str | os.PathLike, label: str = "", extractor: str = "",
     )
 
 
+def _check_parent_folders(out: Path) -> None:
+    """A file where a folder above the trial folder should be (a study's arm folder, say)."""
+    above = next((p for p in out.parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise ConfigError(
+            f"{str(above)!r} is a file, where the folder of trial {str(out)!r} should be; move the "
+            "file away and rerun the same command."
+        )
+
+
 def check_trial_folder(spec: TrialSpec) -> None:
     """Refuse a folder that holds a different trial (other settings or not a trial)."""
     out = Path(spec.out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"trial folder {str(out)!r} is a file; pass a folder path with --out.")
+    _check_parent_folders(out)
     if (out / "study.json").exists():
         raise ConfigError(
             f"{str(out)!r} is a study folder (it has study.json); give the trial its own --out folder."
@@ -438,7 +455,7 @@ class _TrialRun:
         self.out = Path(spec.out)
         self.cfg = Config.from_dict(spec.config)
         self.scenario = self.cfg.env.scenario
-        self.status: dict[str, Any] = read_json(self.out / STATUS_FILE) or {}
+        self.status: dict[str, Any] = usable_status(read_json(self.out / STATUS_FILE))
         self.curve: list[dict[str, Any]] = []
         self.clock = None
         self.checkpointer = None  # the AtomicCheckpoint callback while training
@@ -458,6 +475,8 @@ class _TrialRun:
 
     def save_checkpoint(self, model: Any, train_seconds: float, keep: int) -> None:
         d = self.out / CHECKPOINT_DIR
+        if d.exists() and not d.is_dir():  # a file in its place: kept in damaged/, not lost
+            move_aside(self.out, CHECKPOINT_DIR)
         d.mkdir(exist_ok=True)
         n = int(model.num_timesteps)
         path = d / f"step_{n:09d}.zip"

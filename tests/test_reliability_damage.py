@@ -234,3 +234,27 @@ def test_a_resume_redoes_the_periodic_evaluation_the_stop_skipped(finished, tmp_
     assert "resumed from step 64" in res.output
     kinds = [ln.split(",")[:2] for ln in (trial / "eval_curve.csv").read_text().splitlines()[1:]]
     assert kinds == [["64", "periodic"], [str(STEPS), "final"]]
+
+
+def test_a_trial_killed_while_evaluating_is_re_evaluated_and_never_called_trained(finished, tmp_path):
+    """Killed (SIGKILL, OOM) after training, during the final evaluation: the rerun evaluates
+    the final model again and says so; it does not train, and its line does not say "trained"."""
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    trial = _trial(out, 0)
+    before, model = _evaluation(trial), sha256_file(trial / "model.zip")
+    st = json.loads((trial / "status.json").read_text())
+    st.update(state="running", phase="evaluating", trained=True, timesteps=STEPS)
+    (trial / "status.json").write_text(json.dumps(st))
+    (trial / "evaluation.json").unlink()
+    rows = (trial / "eval_curve.csv").read_text().splitlines()
+    (trial / "eval_curve.csv").write_text("\n".join(r for r in rows if ",final," not in r) + "\n")
+    res = _compare(out)
+    assert res.exit_code == 0, res.output
+    [line] = _lines(res.output, "nature_cnn seed 0:")
+    assert line.strip().startswith("done") and "re-evaluated from model.zip" in line, line
+    assert "[trained]" not in line and "resumed from" not in line, line
+    assert _evaluation(trial) == before and sha256_file(trial / "model.zip") == model  # not retrained
+    st = json.loads((trial / "status.json").read_text())
+    assert st["state"] == "done" and st["timesteps"] == STEPS
+    assert st["train_seconds"] > 0  # the training time of the run that trained it, kept

@@ -21,7 +21,7 @@ from drivefx_core.cli.report import export_command, report_command
 from drivefx_core.cli.robustness import robustness_command
 from drivefx_core.cli.scenarios import scenarios_command
 from drivefx_core.cli.study import compare_command, evaluate_command, train_command
-from drivefx_core.errors import DrivefxError, disk_full_cause, disk_full_message
+from drivefx_core.errors import DrivefxError, disk_full_cause, disk_full_message, file_in_the_way
 from drivefx_core.interrupt import Interrupted, received, signal_name, stop_on_signals
 
 
@@ -38,7 +38,10 @@ class DrivefxGroup(click.Group):
         except OSError as exc:
             full = disk_full_cause(exc)
             if full is None:
-                raise
+                if (line := file_in_the_way(exc)) is None:
+                    raise
+                click.echo(f"Error: {line}", err=True)
+                sys.exit(2)
             click.echo(f"Error: {disk_full_message(full, 'drivefx ' + (ctx.invoked_subcommand or ''))}",
                        err=True)
             sys.exit(2)
