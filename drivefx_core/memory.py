@@ -121,6 +121,11 @@ def forward_bytes(obs_shape: Sequence[int], batch: int = 1) -> int:
     return int(batch) * _elements(obs_shape) * 4 * (2 + ACTIVATION_VALUES_PER_INPUT)
 
 
+def parameter_bytes(n_params: int) -> int:
+    """Training ``n_params`` float32 parameters: weights, gradients and Adam's two moments."""
+    return int(n_params) * 4 * 4
+
+
 def env_bytes(obs_shape: Sequence[int]) -> int:
     """One env drawing ``obs_shape`` = (stack, W, H) frames: the stacked frames, the
     observation space's bounds, and the rendering surfaces of one frame."""
@@ -176,5 +181,6 @@ __all__ = [
     "env_bytes",
     "forward_bytes",
     "gib",
+    "parameter_bytes",
     "trial_bytes",
 ]

@@ -253,6 +253,7 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
         # with pretrained weights, load them for real: a corrupt file or one of another
         # architecture is found here, not when each trial starts
         weights = bool(kwargs.get("pretrained") or kwargs.get("weights"))
+        check_model_memory(spec.name, checked, obs_space)  # features_dim=10**9: not built for real
         with torch.no_grad(), contextlib.nullcontext() if weights else loading_saved_model():
             DrivefxExtractor(obs_space, extractor=spec.name, **dict(kwargs))
     except DrivefxError:
@@ -273,6 +274,25 @@ def _observation_space(config: Config) -> Any:
         return env.observation_space
     finally:
         env.close()
+
+
+def check_model_memory(name: str, kwargs: Mapping[str, Any], obs_space: Any) -> None:
+    """Refuse an extractor whose parameters this machine cannot hold (counted on the meta
+    device: nothing allocated). A factory that cannot build on the meta device is not checked."""
+    import torch
+
+    from drivefx_core.extractor import DrivefxExtractor, loading_saved_model
+    from drivefx_core.introspect import count_parameters
+    from drivefx_core.memory import check_fits, parameter_bytes
+
+    try:
+        with torch.device("meta"), loading_saved_model():
+            n = count_parameters(DrivefxExtractor(obs_space, extractor=name, **dict(kwargs)))[0]
+    except Exception:
+        return
+    opts = ", ".join(f"{k}={v}" for k, v in kwargs.items() if isinstance(v, int) and not isinstance(v, bool))
+    check_fits(f"extractor {name!r}" + (f" with {opts}" if opts else "") + f" ({n:,} parameters)",
+               parameter_bytes(n), "lower extractor.features_dim (or the option that sizes the network)")
 
 
 def check_memory(config: Config, obs_space: Any, trials: int = 1) -> None:

@@ -161,3 +161,26 @@ def test_the_estimates_follow_the_sizes():
     # every env worker is a process
     assert memory.trial_bytes((4, 64, 64), n_envs=3, n_steps=512, batch_size=64) - \
         memory.trial_bytes((4, 64, 64), n_envs=2, n_steps=512, batch_size=64) > memory.ENV_WORKER_BYTES
+
+
+def test_a_network_beyond_the_machine_is_counted_not_built(tmp_path, free):
+    """features_dim=3,000,000 makes nature_cnn's last layer 3 billion parameters (46 GiB to
+    train): counted on the meta device and refused, never allocated."""
+    free(8 * GiB)
+    t0 = time.monotonic()
+    res = _invoke("compare", "nature_cnn", "--steps", "64", "--seeds", "1", "--out", str(tmp_path / "s"),
+                  *_sets(TINY), "--set", "extractor.features_dim=3000000")
+    _refused(res, "extractor 'nature_cnn' with features_dim=3000000 (3,075,071,840 parameters)",
+             "lower extractor.features_dim")
+    assert time.monotonic() - t0 < 60
+    free(64 * GiB)  # counted the same way, it fits a big machine (planned, not trained)
+    from drivefx_core.study import check_model_memory
+
+    check_model_memory("nature_cnn", {"features_dim": 3_000_000}, _space())
+
+
+def _space():
+    import gymnasium as gym
+    import numpy as np
+
+    return gym.spaces.Box(0, 255, (1, 64, 64), np.uint8)
