@@ -258,3 +258,99 @@ def test_a_trial_killed_while_evaluating_is_re_evaluated_and_never_called_traine
     st = json.loads((trial / "status.json").read_text())
     assert st["state"] == "done" and st["timesteps"] == STEPS
     assert st["train_seconds"] > 0  # the training time of the run that trained it, kept
+
+
+# -- more damage, found by trying (each crashed with a traceback or failed a trial before)
+
+def _unfinish(trial: Path) -> None:
+    """Make ``trial`` one that was stopped at its step-64 checkpoint."""
+    st = json.loads((trial / "status.json").read_text())
+    st.update(state="interrupted", phase="training", trained=False, timesteps=64)
+    (trial / "status.json").write_text(json.dumps(st))
+    for name in ("model.zip", "evaluation.json"):
+        (trial / name).unlink()
+
+
+def _edit_json(path: Path, **changes) -> None:
+    record = json.loads(path.read_text())
+    record.update(changes)
+    path.write_text(json.dumps(record))
+
+
+def _replace_with_file(path: Path) -> None:
+    shutil.rmtree(path)
+    path.write_text("x")
+
+
+def _replace_with_folder(path: Path) -> None:
+    path.unlink()
+    path.mkdir()
+
+
+def _unfinished_with(fn):
+    def damage(out: Path) -> None:
+        _unfinish(_trial(out, 0))
+        fn(_trial(out, 0))
+    return damage
+
+
+MORE_DAMAGE = {
+    "status.json fields of the wrong type": (
+        lambda out: _edit_json(_trial(out, 0) / "status.json", checksums=[1], attempts="x", timesteps="abc"),
+        0, "status.json is not a status record (checksums is list [1]); this run will rebuild"),
+    "study.json fields of the wrong type": (
+        lambda out: _edit_json(out / "study.json", arms=5, trials="x"),
+        0, "Repair: study.json is unreadable: rebuilt from the 3 trial folder(s)"),
+    "baselines.json not a table": (
+        lambda out: (out / "baselines.json").write_text("[1, 2]"), 0, "3 done already, 0 to run"),
+    "an arm folder replaced by a file": (
+        lambda out: _replace_with_file(out / "nature_cnn"),
+        2, "nature_cnn' is a file, where the folder of trial"),
+    "summary.csv replaced by a folder": (
+        lambda out: _replace_with_folder(out / "summary.csv"),
+        2, "a file or folder is in the way of one drivefx writes; move it away and rerun"),
+    "checkpoints of an unfinished trial replaced by a file": (
+        _unfinished_with(lambda t: _replace_with_file(t / "checkpoints")),
+        0, "nature_cnn seed 0: return"),
+    "status.json of an unfinished trial with fields of the wrong type": (
+        _unfinished_with(lambda t: _edit_json(t / "status.json", attempts="x", checksums="y")),
+        0, "resumed from step 64"),
+}
+
+
+@pytest.mark.parametrize("case", list(MORE_DAMAGE))
+def test_more_damage_is_repaired_or_one_line(finished, tmp_path, case):
+    damage, code, needle = MORE_DAMAGE[case]
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    before = {s: _evaluation(_trial(out, s)) for s in (1, 2)}
+    damage(out)
+    res = _compare(out)
+    assert "Traceback" not in res.output and res.exit_code == code, (res.exit_code, res.output, res.exception)
+    assert needle in res.output, res.output
+    if code == 2:
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("Error: "), res.stderr
+    else:
+        for s in SEEDS:
+            st = json.loads((_trial(out, s) / "status.json").read_text())
+            assert st["state"] == "done", (s, st)
+    for s in (1, 2):  # finished trials untouched by the damage are kept as they were
+        if (out / "nature_cnn").is_dir():
+            assert _evaluation(_trial(out, s)) == before[s]
+    if case.startswith("checkpoints"):  # the file that was in the way is kept, not deleted
+        assert list((_trial(out, 0) / "damaged").glob("checkpoints.*"))
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_evaluate_refuses_a_damaged_model_in_one_line(finished, tmp_path, mode):
+    from drivefx_core.cli.main import cli
+
+    out = tmp_path / "study"
+    shutil.copytree(finished, out)
+    _damage(_trial(out, 0) / "model.zip", mode)
+    res = CliRunner().invoke(cli, ["evaluate", str(_trial(out, 0)), "--episodes", "1"])
+    assert res.exit_code == 2 and "Traceback" not in res.output, (res.exit_code, res.output, res.exception)
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("Error: ") and "model.zip" in lines[0], lines
+    assert "rerun" in lines[0] and ("train/compare" in lines[0]), lines[0]

@@ -4,6 +4,9 @@ Every case is checked through the real CLI (in-process, ``CliRunner``): exit
 status 2, one ``Error:`` line, no traceback, and nothing trained or measured.
 The full-disk case runs a real compare on a small tmpfs (needs mount rights;
 skipped elsewhere).
+
+Which test covers which case of issue #11, and how each fails on the code before
+the work: the table at the end of docs/interruption-and-repair.md.
 """
 
 from __future__ import annotations
