@@ -1097,18 +1097,23 @@ def evaluate_run(
             f"{str(run)!r} is a study folder; pass one of its trial folders, e.g. {str(run)}/<extractor>/seed_0."
         )
     meta = read_json(run / "config.json")
-    if meta is None or "config" not in meta:
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
         raise ConfigError(f"{str(run)!r} has no readable config.json; it is not a drivefx trial folder.")
     model_path = run / "model.zip"
+    from drivefx_core.integrity import check_trial, model_problem, usable_status
+
     if not model_path.is_file():
+        if check_trial(run).was_done:  # it had finished: the model was deleted or moved since
+            raise ConfigError(
+                f"{str(model_path)!r} of this finished trial is missing; rerun the train/compare command "
+                "that made it: it retrains the model from the trial's newest checkpoint."
+            )
         raise ConfigError(
             f"{str(run)!r} has no model.zip (training did not finish); rerun its train/compare "
             "command to resume it."
         )
-    from drivefx_core.integrity import model_problem
-
-    status = read_json(run / "status.json")
-    expected = ((status or {}).get("checksums") or {}).get("model.zip") if isinstance(status, dict) else None
+    status = usable_status(read_json(run / "status.json"))
+    expected = (status.get("checksums") or {}).get("model.zip")
     if why := model_problem(model_path, expected):
         raise ConfigError(
             f"{str(model_path)!r} is {why}; rerun the train/compare command that made it: it "

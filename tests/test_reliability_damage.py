@@ -354,3 +354,5 @@ def test_evaluate_refuses_a_damaged_model_in_one_line(finished, tmp_path, mode):
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("Error: ") and "model.zip" in lines[0], lines
     assert "rerun" in lines[0] and ("train/compare" in lines[0]), lines[0]
+    assert "did not finish" not in lines[0]  # it had finished: the rerun repairs, it does not resume
+    assert "retrains the model from the trial's newest checkpoint" in lines[0], lines[0]
