@@ -57,7 +57,12 @@ from drivefx_core.errors import (
     disk_full_message,
 )
 from drivefx_core.evaluation import Evaluation, env_options
-from drivefx_core.integrity import check_trial, study_record_problem
+from drivefx_core.integrity import (
+    check_trial,
+    evaluation_problem,
+    read_json_file,
+    study_record_problem,
+)
 from drivefx_core.interrupt import stop_on_signals
 from drivefx_core.provenance import (
     atomic_write_json,
@@ -497,6 +502,20 @@ def _check_existing_study(plan: StudyPlan) -> None:
             plan.repairs.append(
                 f"{spec.label} seed {spec.seed}: {damage.describe()}; this run will {damage.plan_text()}."
             )
+        elif damage.done and (why := _untrained_problem(Path(spec.out))):
+            plan.repairs.append(
+                f"{spec.label} seed {spec.seed}: {UNTRAINED_FILE} is {why}; the trial stays done, and its "
+                "untrained baseline is left out of the summary (the step-0 network was not kept)."
+            )
+
+
+def _untrained_problem(folder: Path) -> str | None:
+    """Why a trial's ``evaluation_untrained.json`` (its step-0 baseline) is unusable, or ``None``
+    (also when there is none: a resumed trial or an older folder)."""
+    if not (folder / UNTRAINED_FILE).exists():
+        return None
+    record, why = read_json_file(folder / UNTRAINED_FILE)
+    return why or evaluation_problem(record)
 
 
 def _recover_study_record(plan: StudyPlan) -> None:
@@ -1072,7 +1091,7 @@ def _untrained_per_seed(out: Path, trials: Sequence[Mapping[str, Any]]) -> dict[
     per: dict[int, dict[str, float]] = {}
     for t in trials:
         ev = read_json(out / t["folder"] / UNTRAINED_FILE)
-        if isinstance(ev, dict) and ev.get("per_episode"):
+        if isinstance(ev, dict) and ev.get("per_episode") and evaluation_problem(ev) is None:
             per[int(t["seed"])] = Evaluation.from_dict(ev).aggregates()
     return per
 

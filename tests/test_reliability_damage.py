@@ -312,6 +312,9 @@ MORE_DAMAGE = {
     "checkpoints of an unfinished trial replaced by a file": (
         _unfinished_with(lambda t: _replace_with_file(t / "checkpoints")),
         0, "nature_cnn seed 0: return"),
+    "evaluation_untrained.json garbage": (  # silently dropped from the summary before
+        lambda out: (_trial(out, 0) / "evaluation_untrained.json").write_text('{"per_episode": "zz"}'),
+        0, "evaluation_untrained.json is not an evaluation record (fields missing); the trial stays done"),
     "status.json of an unfinished trial with fields of the wrong type": (
         _unfinished_with(lambda t: _edit_json(t / "status.json", attempts="x", checksums="y")),
         0, "resumed from step 64"),

@@ -195,8 +195,11 @@ with _study_lock(Path(sys.argv[1])):
 def test_a_lock_of_a_pid_that_is_not_the_run_does_not_block(tmp_path):
     """Only a live drivefx run locks a study: not any live pid, not any live Python."""
     from drivefx_core.errors import ConfigError
-    from drivefx_core.provenance import atomic_write_json, process_start
+    from drivefx_core.provenance import atomic_write_json
     from drivefx_core.study import LOCK_FILE, _host, plan_study, write_study_record
+
+    def process_start(pid: int) -> str:  # field 22 of /proc/PID/stat: start time in clock ticks
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
 
     out = tmp_path / "s"
     write_study_record(plan_study(["nature_cnn"], steps=64, seeds=1, out=out, sets=TINY))
