@@ -384,11 +384,13 @@ def test_train_and_evaluate_refusals(tmp_path):
 def test_another_live_process_holds_the_study(tmp_path):
     out = tmp_path / "locked"
     write_study_record(plan_study(["nature_cnn"], steps=64, seeds=1, out=out, overrides=_overrides()))
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    # a drivefx process holding the study's lock (as a running compare does); a live Python
+    # that is not drivefx does not lock it (tests/test_reliability_inputs.py)
+    hold = ("import sys, time; from pathlib import Path; from drivefx_core.study import _study_lock\n"
+            "with _study_lock(Path(sys.argv[1])):\n    print('held', flush=True); time.sleep(60)")
+    sleeper = subprocess.Popen([sys.executable, "-c", hold, str(out)], stdout=subprocess.PIPE, text=True)
     try:
-        import socket
-
-        (out / "study.lock").write_text(json.dumps({"pid": sleeper.pid, "host": socket.gethostname()}))
+        assert sleeper.stdout.readline().strip() == "held"
         with pytest.raises(DrivefxError, match=f"another drivefx process \\(pid {sleeper.pid}\\)"):
             plan_study(["nature_cnn"], steps=64, seeds=1, out=out, overrides=_overrides())
     finally:
