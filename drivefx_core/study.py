@@ -36,6 +36,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
+from drivefx_core import studylock
 from drivefx_core.baselines import LABELS as SCRIPTED_LABELS
 from drivefx_core.baselines import UNTRAINED_FILE, paired_improvement, read_baselines
 from drivefx_core.config import (
@@ -56,7 +57,12 @@ from drivefx_core.errors import (
     disk_full_message,
 )
 from drivefx_core.evaluation import Evaluation, env_options
-from drivefx_core.integrity import check_trial
+from drivefx_core.integrity import (
+    check_trial,
+    evaluation_problem,
+    read_json_file,
+    study_record_problem,
+)
 from drivefx_core.interrupt import stop_on_signals
 from drivefx_core.provenance import (
     atomic_write_json,
@@ -252,6 +258,7 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
         # with pretrained weights, load them for real: a corrupt file or one of another
         # architecture is found here, not when each trial starts
         weights = bool(kwargs.get("pretrained") or kwargs.get("weights"))
+        check_model_memory(spec.name, checked, obs_space)  # features_dim=10**9: not built for real
         with torch.no_grad(), contextlib.nullcontext() if weights else loading_saved_model():
             DrivefxExtractor(obs_space, extractor=spec.name, **dict(kwargs))
     except DrivefxError:
@@ -272,6 +279,37 @@ def _observation_space(config: Config) -> Any:
         return env.observation_space
     finally:
         env.close()
+
+
+def check_model_memory(name: str, kwargs: Mapping[str, Any], obs_space: Any) -> None:
+    """Refuse an extractor whose parameters this machine cannot hold (counted on the meta
+    device: nothing allocated). A factory that cannot build on the meta device is not checked."""
+    import torch
+
+    from drivefx_core.extractor import DrivefxExtractor, loading_saved_model
+    from drivefx_core.introspect import count_parameters
+    from drivefx_core.memory import check_fits, parameter_bytes
+
+    try:
+        with torch.device("meta"), loading_saved_model():
+            n = count_parameters(DrivefxExtractor(obs_space, extractor=name, **dict(kwargs)))[0]
+    except Exception:
+        return
+    opts = ", ".join(f"{k}={v}" for k, v in kwargs.items() if isinstance(v, int) and not isinstance(v, bool))
+    check_fits(f"extractor {name!r}" + (f" with {opts}" if opts else "") + f" ({n:,} parameters)",
+               parameter_bytes(n), "lower extractor.features_dim (or the option that sizes the network)")
+
+
+def check_memory(config: Config, obs_space: Any, trials: int = 1) -> None:
+    """Refuse, in one line, a trial (or ``study.jobs`` trials at once) this machine cannot hold."""
+    from drivefx_core.executors.pool import resolve_jobs
+    from drivefx_core.memory import check_trial_fits
+
+    jobs = config.study.jobs
+    at_once = min(max(1, int(trials)), resolve_jobs("auto" if jobs == 0 else jobs, config.train.n_envs))
+    check_trial_fits(tuple(obs_space.shape), n_envs=config.train.n_envs, n_steps=config.ppo.n_steps,
+                     batch_size=config.ppo.batch_size, jobs=at_once,
+                     itemsize=getattr(getattr(obs_space, "dtype", None), "itemsize", 1))
 
 
 def default_study_dir(config: Config) -> Path:
@@ -336,6 +374,7 @@ def plan_study(
                     f"extractors.{n}: unknown extractor {n!r}.{did_you_mean(n, registry.names())}"
                 ) from None
     obs_space = _observation_space(cfg)
+    check_memory(cfg, obs_space, trials=len(names) * cfg.study.seeds)
     if out is None:
         out = default_study_dir(cfg)
     out_p = Path(out).expanduser()
@@ -386,7 +425,7 @@ def plan_study(
 def _recorded_speed_decisions(out: Path) -> dict[str, dict[str, Any]]:
     """The per-arm speed decisions an existing study.json holds (label -> decision)."""
     old = read_json(out / STUDY_FILE) if out.is_dir() else None
-    if not isinstance(old, dict):
+    if study_record_problem(old):
         return {}
     return {a["label"]: a["speed_decision"] for a in old.get("arms", [])
             if isinstance(a, dict) and a.get("speed_decision") and "label" in a}
@@ -429,13 +468,13 @@ def _check_existing_study(plan: StudyPlan) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"output folder {str(out)!r} is a file, not a folder; pass a folder path with --out.")
     lock = read_json(out / LOCK_FILE)
-    if isinstance(lock, dict) and lock.get("pid") != os.getpid() and _lock_holder_alive(lock):
+    if isinstance(lock, dict) and lock.get("pid") != os.getpid() and _lock_holder_alive(lock, out / LOCK_FILE):
         raise ConfigError(
             f"study {str(out)!r} is being run by another drivefx process (pid {lock['pid']}); "
             "wait for it or stop it first."
         )
     old = read_json(out / STUDY_FILE)
-    if old is not None and not isinstance(old, dict):
+    if old is not None and study_record_problem(old):
         old = None
     if old is None and ((out / STUDY_FILE).exists() or any(out.glob("*/seed_*/status.json"))):
         _recover_study_record(plan)  # damaged or deleted: the trial folders say what it held
@@ -463,6 +502,20 @@ def _check_existing_study(plan: StudyPlan) -> None:
             plan.repairs.append(
                 f"{spec.label} seed {spec.seed}: {damage.describe()}; this run will {damage.plan_text()}."
             )
+        elif damage.done and (why := _untrained_problem(Path(spec.out))):
+            plan.repairs.append(
+                f"{spec.label} seed {spec.seed}: {UNTRAINED_FILE} is {why}; the trial stays done, and its "
+                "untrained baseline is left out of the summary (the step-0 network was not kept)."
+            )
+
+
+def _untrained_problem(folder: Path) -> str | None:
+    """Why a trial's ``evaluation_untrained.json`` (its step-0 baseline) is unusable, or ``None``
+    (also when there is none: a resumed trial or an older folder)."""
+    if not (folder / UNTRAINED_FILE).exists():
+        return None
+    record, why = read_json_file(folder / UNTRAINED_FILE)
+    return why or evaluation_problem(record)
 
 
 def _recover_study_record(plan: StudyPlan) -> None:
@@ -476,7 +529,7 @@ def _recover_study_record(plan: StudyPlan) -> None:
     for cfg_path in sorted(out.glob("*/seed_*/config.json")):
         meta = read_json(cfg_path)
         folder = str(cfg_path.parent.relative_to(out))
-        if not isinstance(meta, dict) or "settings" not in meta:
+        if not isinstance(meta, dict) or not isinstance(meta.get("settings"), dict):
             continue  # a damaged trial config: check_trial_folder judges the planned ones
         kwargs = plan.config.extractor_kwargs(meta.get("extractor", ""),
                                               pretrained=True if meta.get("pretrained") else None)
@@ -506,7 +559,7 @@ def _recover_study_record(plan: StudyPlan) -> None:
     )
 
 
-def _lock_holder_alive(lock: Mapping[str, Any]) -> bool:
+def _lock_holder_alive(lock: Mapping[str, Any], path: Path) -> bool:
     """The drivefx run that wrote ``lock`` still runs (same host, pid and start time).
 
     A pid alone is not enough: after a crash or a reboot the system gives it to
@@ -518,15 +571,12 @@ def _lock_holder_alive(lock: Mapping[str, Any]) -> bool:
         return False
     if lock.get("host") != _host() or not pid_alive(pid):
         return False
+    if lock.get("flock") and (held := studylock.is_held(path)) is not None:
+        return held  # the run holds it while it runs: the kernel's answer, whatever the pid
     started, now = lock.get("started"), process_start(pid)
-    if started is not None and now is not None:
-        return str(started) == now
-    try:  # a lock without a start time: at least the program must be Python (drivefx)
-        with open(f"/proc/{pid}/cmdline", "rb") as fh:
-            cmd = fh.read()
-    except OSError:
-        return True  # no /proc here: trust the pid
-    return b"python" in cmd or b"drivefx" in cmd
+    if started is not None and now is not None and str(started) != now:
+        return False  # the pid was given to another process
+    return studylock.runs_drivefx(pid) is not False  # an older lock: the program must be drivefx
 
 
 def _host() -> str:
@@ -542,7 +592,7 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
     """Create or extend ``study.json`` (arms, seeds and trials are the union over runs)."""
     path = plan.out / STUDY_FILE
     old = read_json(path)
-    if not isinstance(old, dict):
+    if study_record_problem(old):
         if path.exists():  # damaged (plan_study checked the trial folders): keep it aside
             from drivefx_core.integrity import move_aside
 
@@ -585,10 +635,12 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
 def _study_lock(out: Path):
     path = out / LOCK_FILE
     atomic_write_json(path, {"pid": os.getpid(), "host": _host(), "since": now_iso(),
-                             "started": process_start(os.getpid())})
+                             "started": process_start(os.getpid()), "flock": studylock.fcntl is not None})
+    fd = studylock.hold(path)  # held until the run ends, however it ends
     try:
         yield
     finally:
+        studylock.release(fd)
         with contextlib.suppress(OSError):
             lock = read_json(path) or {}
             if lock.get("pid") == os.getpid():
@@ -726,6 +778,7 @@ def plan_train(
     name = get_registry().get(extractor).name
     kwargs = cfg.extractor_kwargs(name)
     obs_space = _observation_space(cfg)
+    check_memory(cfg, obs_space)
     validate_extractor(name, kwargs, cfg, obs_space)
     pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
     if out is None:
@@ -980,7 +1033,7 @@ def summarize(out: str | os.PathLike) -> Summary:
     """The summary of the study in ``out``, read from its trial folders."""
     out = Path(out)
     study = read_json(out / STUDY_FILE)
-    if study is None:
+    if study is None or study_record_problem(study):
         raise ConfigError(f"{str(out)!r} is not a study folder (no readable study.json).")
     rows: list[SummaryRow] = []
     baselines: list[SummaryRow] = []
@@ -1038,7 +1091,7 @@ def _untrained_per_seed(out: Path, trials: Sequence[Mapping[str, Any]]) -> dict[
     per: dict[int, dict[str, float]] = {}
     for t in trials:
         ev = read_json(out / t["folder"] / UNTRAINED_FILE)
-        if isinstance(ev, dict) and ev.get("per_episode"):
+        if isinstance(ev, dict) and ev.get("per_episode") and evaluation_problem(ev) is None:
             per[int(t["seed"])] = Evaluation.from_dict(ev).aggregates()
     return per
 
@@ -1063,18 +1116,23 @@ def evaluate_run(
             f"{str(run)!r} is a study folder; pass one of its trial folders, e.g. {str(run)}/<extractor>/seed_0."
         )
     meta = read_json(run / "config.json")
-    if meta is None or "config" not in meta:
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
         raise ConfigError(f"{str(run)!r} has no readable config.json; it is not a drivefx trial folder.")
     model_path = run / "model.zip"
+    from drivefx_core.integrity import check_trial, model_problem, usable_status
+
     if not model_path.is_file():
+        if check_trial(run).was_done:  # it had finished: the model was deleted or moved since
+            raise ConfigError(
+                f"{str(model_path)!r} of this finished trial is missing; rerun the train/compare command "
+                "that made it: it retrains the model from the trial's newest checkpoint."
+            )
         raise ConfigError(
             f"{str(run)!r} has no model.zip (training did not finish); rerun its train/compare "
             "command to resume it."
         )
-    from drivefx_core.integrity import model_problem
-
-    status = read_json(run / "status.json")
-    expected = ((status or {}).get("checksums") or {}).get("model.zip") if isinstance(status, dict) else None
+    status = usable_status(read_json(run / "status.json"))
+    expected = (status.get("checksums") or {}).get("model.zip")
     if why := model_problem(model_path, expected):
         raise ConfigError(
             f"{str(model_path)!r} is {why}; rerun the train/compare command that made it: it "
