@@ -249,3 +249,21 @@ def test_sigterm_stops_parallel_jobs_started_from_a_background_shell(tmp_path):
     for trial in trials:
         _check_interrupted(trial, "SIGTERM")
     assert _no_process_left(proc.pid) == []
+
+
+def test_jobs_stop_when_the_run_is_killed_outright(tmp_path):
+    """SIGKILL (or the OOM killer) on a ``--jobs 2`` run: its jobs must not train on as orphans
+    (a rerun would start the same trial twice in one folder). They get the parent-death
+    SIGTERM, mark themselves interrupted, and the rerun resumes them."""
+    out = tmp_path / "study"
+    trials = [out / "nature_cnn" / f"seed_{s}" for s in (0, 1)]
+    args = _args(out, 1280, "--jobs", "2")
+    args[args.index("--seeds") + 1] = "2"
+    proc = _start(args)
+    for trial in trials:
+        _wait_training(proc, trial, past=128)
+    os.kill(proc.pid, signal.SIGKILL)  # the run only, as the OOM killer would
+    proc.communicate(timeout=60)
+    assert _no_process_left(proc.pid, within=STOP_WITHIN_S) == []
+    for trial in trials:
+        _check_interrupted(trial, "SIGTERM")

@@ -104,7 +104,7 @@ class LocalPoolExecutor:
         spec_path.write_text(json.dumps(spec.to_dict()), encoding="utf-8")
         cmd = [self.python, "-m", "drivefx_core.executors.pool", str(spec_path), str(result_path),
                str(self.threads)]
-        return subprocess.Popen(cmd, env=job_env(self.threads)), result_path
+        return subprocess.Popen(cmd, env={**job_env(self.threads), PARENT_ENV: str(os.getpid())}), result_path
 
     def _collect(self, proc: subprocess.Popen, result_path: Path, spec: TrialSpec) -> TrialResult:
         data = read_json(result_path)
@@ -202,9 +202,33 @@ def _failed(spec: TrialSpec, error: str) -> TrialResult:
     return res
 
 
+PARENT_ENV = "DRIVEFX_POOL_PARENT"
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def _stop_with_parent() -> None:
+    """Ask the kernel for SIGTERM when the pool's process dies (Linux), and check it is alive.
+
+    Why: when the run is killed outright (SIGKILL, the OOM killer) its jobs would train on
+    as orphans, and a rerun would start the same trial again in the same folder: two
+    writers. With the parent-death signal each job stops like on any SIGTERM (marked
+    interrupted, checkpoint when quick) and the rerun resumes it. Elsewhere: a no-op.
+    """
+    parent = os.environ.get(PARENT_ENV)
+    if not sys.platform.startswith("linux") or not parent:
+        return
+    with contextlib.suppress(OSError, AttributeError):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != int(parent):  # the pool died before the request was in place
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
 def _job_main(argv: Sequence[str]) -> int:
     """One job: ``SPEC_JSON RESULT_JSON THREADS``; torch is first imported here (env already set)."""
     spec_path, result_path, threads = argv
+    _stop_with_parent()
     import torch
 
     torch.set_num_threads(max(1, int(threads)))  # train.torch_threads, if set, still wins
