@@ -59,7 +59,8 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
-from drivefx_core import bench, policy_kwargs  # noqa: E402
+from drivefx_core import policy_kwargs  # noqa: E402
+from drivefx_core.measure import bench  # noqa: E402
 from drivefx_core.speed import (  # noqa: E402
     interleaved,
     machine_info,

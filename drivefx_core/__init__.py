@@ -22,8 +22,7 @@ from drivefx_core.extractor import (
 from drivefx_core.hookspecs import hookimpl
 from drivefx_core.registry import Registry, get_registry, get_spec
 from drivefx_core.spec import BuildContext, ExtractorSpec, InputAdapterSpec, PretrainedWeights
-
-__version__ = "0.2.0"
+from drivefx_core.version import __version__  # noqa: F401
 
 __all__ = [
     "BuildContext",

@@ -30,8 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from drivefx_core.config import Config
+from drivefx_core.errors import ConfigError
+from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
 from drivefx_core.provenance import atomic_write_json, fingerprint, now_iso, read_json
-from drivefx_core.trial import UNTRAINED_FILE
+from drivefx_core.scenarios import make_env
+
+#: A trial folder's evaluation of its untrained policy (written before training).
+UNTRAINED_FILE = "evaluation_untrained.json"
 
 BASELINES_FILE = "baselines.json"
 BASELINES_FORMAT = 1
@@ -48,8 +54,6 @@ class RandomSteering:
 
     def __init__(self, action_space: Any, seed: int) -> None:
         if not hasattr(action_space, "low"):
-            from drivefx_core.errors import ConfigError
-
             raise ConfigError(f"the random-steering baseline needs a continuous (Box) action space, got "
                               f"{action_space}; it is defined for steering scenarios such as paper.")
         self.low = np.asarray(action_space.low, dtype=np.float32)
@@ -73,8 +77,6 @@ class LaneKeeper:
                  lateral_gain: float = LATERAL_GAIN) -> None:
         shape = getattr(env.action_space, "shape", None)
         if shape != (1,):
-            from drivefx_core.errors import ConfigError
-
             raise ConfigError(
                 f"the lane-keeper baseline needs a steering-only action (shape (1,)), got {shape}; "
                 "it is defined for the paper scenario's continuous steering."
@@ -100,10 +102,6 @@ class LaneKeeper:
 
 
 def _env_and_seeds(config: Mapping[str, Any]) -> tuple[Any, list[int], bool, str]:
-    from drivefx_core.config import Config
-    from drivefx_core.evaluation import env_options, eval_seeds
-    from drivefx_core.scenarios import make_env
-
     cfg = Config.from_dict(dict(config))
     env = make_env(cfg.env.scenario, **env_options(cfg.env.stack_size, cfg.env.config))
     return env, eval_seeds(cfg.eval.episodes, cfg.eval.first_seed), cfg.eval.deterministic, cfg.env.scenario
@@ -116,9 +114,6 @@ def evaluate_baseline(name: str, config: Mapping[str, Any], seed: int = 0) -> di
     :param seed: the random stream of ``random`` (ignored by the deterministic lane keeper).
     Returns :meth:`Evaluation.to_dict` plus ``baseline`` and ``seed``.
     """
-    from drivefx_core.errors import ConfigError
-    from drivefx_core.evaluation import evaluate
-
     if name not in SCRIPTED:
         raise ConfigError(f"unknown baseline {name!r}; choose one of: {', '.join(SCRIPTED)}.")
     env, seeds, deterministic, scenario = _env_and_seeds(config)
@@ -137,9 +132,6 @@ def evaluate_untrained(model: Any, trial_out: str | Path, config: Mapping[str, A
     with its own eval env and the final evaluation's seeds and action mode. Deterministic
     actions draw no random numbers, so training afterwards is unchanged.
     """
-    from drivefx_core.config import Config
-    from drivefx_core.evaluation import eval_seeds, evaluate
-
     cfg = Config.from_dict(dict(config))
     ev = evaluate(model, cfg.env.scenario, seeds=eval_seeds(cfg.eval.episodes, cfg.eval.first_seed),
                   env=env, deterministic=cfg.eval.deterministic)
@@ -150,8 +142,6 @@ def evaluate_untrained(model: Any, trial_out: str | Path, config: Mapping[str, A
 
 def prefix_aggregates(record: Mapping[str, Any], episodes: int) -> dict[str, float]:
     """Aggregates of the first ``episodes`` episodes of an evaluation dict (periodic-eval seeds)."""
-    from drivefx_core.evaluation import Evaluation
-
     ev = Evaluation.from_dict(record)
     ev.episodes = ev.episodes[: max(1, int(episodes))]
     return ev.aggregates()

@@ -18,6 +18,7 @@ from typing import Any
 
 from drivefx_core.config import EVAL_SEED_FLOOR
 from drivefx_core.errors import ConfigError
+from drivefx_core.scenarios import get_scenario, make_env
 
 TERMINAL_REASONS = ("crash", "off_road", "time_limit", "arrived")
 
@@ -125,7 +126,8 @@ def eval_seeds(episodes: int, first_seed: int = EVAL_SEED_FLOOR) -> list[int]:
     return [first_seed + i for i in range(episodes)]
 
 
-def _reason(info: Mapping[str, Any], terminated: bool, truncated: bool) -> str:
+def termination_reason(info: Mapping[str, Any], terminated: bool, truncated: bool) -> str:
+    """Why an episode ended: the env's ``termination_reason``, else crash, time limit or other."""
     reason = info.get("termination_reason")
     if reason:
         return str(reason)
@@ -146,7 +148,7 @@ def run_episode(model: Any, env: Any, seed: int, policy_frequency: float, determ
         obs, reward, terminated, truncated, info = env.step(action)
         total += float(reward)
         steps += 1
-    reason = _reason(info, terminated, truncated)
+    reason = termination_reason(info, terminated, truncated)
     return EpisodeRecord(
         seed=int(seed),
         steps=steps,
@@ -188,8 +190,6 @@ def evaluate(
     :param env_options: ``make_env`` options (``stack_size``, ``config``) the model was trained with.
     :param deterministic: deterministic actions (the default, as in the paper's races).
     """
-    from drivefx_core.scenarios import get_scenario, make_env
-
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
     if seeds is None:
         if int(episodes) < 1:
@@ -201,7 +201,7 @@ def evaluate(
     own_env = env is None
     if own_env:
         env = make_env(sc.name, **dict(env_options or {}))
-    freq = _policy_frequency(env, sc)
+    freq = policy_frequency(env, sc)
     try:
         records = [run_episode(model, env, s, freq, deterministic) for s in seeds]
     finally:
@@ -216,7 +216,7 @@ def evaluate(
     )
 
 
-def _policy_frequency(env: Any, scenario: Any) -> float:
+def policy_frequency(env: Any, scenario: Any) -> float:
     """Steps per second: the env's own config if it has one (overrides apply), else the scenario's."""
     try:
         cfg = env.unwrapped.config

@@ -21,6 +21,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from drivefx_core.registry import get_registry
+from drivefx_core.version import __version__
+
 # distribution name -> key in versions.json
 _DISTRIBUTIONS = {
     "torch": "torch",
@@ -55,9 +58,7 @@ def versions() -> dict[str, Any]:
     for dist, key in _DISTRIBUTIONS.items():
         out[key] = _dist_version(dist)
     if out["drivefx"] is None:
-        import drivefx_core
-
-        out["drivefx"] = getattr(drivefx_core, "__version__", None)
+        out["drivefx"] = __version__
     try:
         import torch
 
@@ -67,8 +68,6 @@ def versions() -> dict[str, Any]:
         pass
     plugins = []
     try:
-        from drivefx_core.registry import get_registry
-
         for p in get_registry().plugins():
             plugins.append(
                 {

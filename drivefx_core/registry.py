@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import pluggy
 
-from drivefx_core import hookspecs
+import drivefx_core.hookspecs as hookspecs
 from drivefx_core.errors import (
     BrokenPluginError,
     DuplicateExtractorError,

@@ -43,11 +43,18 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core.errors import ConfigError
-
-#: The speed options DrivefxExtractor accepts, with their defaults (the baseline).
-SPEED_DEFAULTS: dict[str, Any] = {"precision": "fp32", "channels_last": False, "compile": False}
-PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "auto")
-CHANNELS_LAST_VALUES: tuple[Any, ...] = (False, True, "auto")
+from drivefx_core.model.extractor import build_concrete
+from drivefx_core.optim import SB3_ADAM_EPS
+from drivefx_core.options import (
+    AUTO_OPTIONS,
+    NOT_BUILD_OPTIONS,
+    PAPER_OBS_SHAPE,
+    PRECISIONS,
+    SPEED_DEFAULTS,
+    check_fused_adam,
+    check_speed_options,
+)
+from drivefx_core.registry import get_registry
 
 CACHE_ENV_VAR = "DRIVEFX_CACHE_DIR"
 CACHE_FILE = "speed.json"
@@ -205,21 +212,6 @@ def threads(n: int | None = None) -> Iterator[None]:
 # -- options ----------------------------------------------------------------------
 
 
-def check_speed_options(precision: Any = "fp32", channels_last: Any = False, compile: Any = False) -> None:
-    """Raise a one-line :class:`ConfigError` for a speed option value that is not valid."""
-    if precision not in PRECISIONS:
-        raise ConfigError(
-            f"precision={precision!r} is not valid; use one of {', '.join(map(repr, PRECISIONS))} "
-            "(fp32 is SB3's default; auto measures which is faster)."
-        )
-    if not (channels_last in CHANNELS_LAST_VALUES and (isinstance(channels_last, bool) or channels_last == "auto")):
-        raise ConfigError(
-            f"channels_last={channels_last!r} is not valid; use False, True or 'auto'."
-        )
-    if not isinstance(compile, bool):
-        raise ConfigError(f"compile={compile!r} is not valid; use False or True.")
-
-
 def candidates(precision: Any, channels_last: Any, device: Any) -> list[tuple[str, bool]]:
     """The concrete (precision, channels_last) pairs "auto" chooses from."""
     precs = ["fp32", "bf16"] if precision == "auto" else [precision]
@@ -363,8 +355,6 @@ def train_step_fn(module, device: Any, batch_size: int, obs_shape: Sequence[int]
     gen = torch.Generator().manual_seed(seed)
     x = torch.rand((batch_size, *obs_shape), generator=gen).to(dev)
     head = torch.nn.Linear(module.features_dim, 2).to(dev)
-    from drivefx_core.optim import SB3_ADAM_EPS
-
     opt = torch.optim.Adam([*module.parameters(), *head.parameters()], lr=3e-4, eps=SB3_ADAM_EPS,
                            fused=True if fused_adam else None)
 
@@ -407,14 +397,7 @@ def interleaved(fns: Mapping[str, Callable[[], Any]], repeats: int, device: Any,
 
 
 def _build(extractor: str, obs_shape: Sequence[int], extractor_kwargs: Mapping[str, Any], **speed: Any):
-    import gymnasium as gym
-    import numpy as np
-
-    from drivefx_core.extractor import build_extractor
-
-    space = gym.spaces.Box(0, 255, tuple(int(s) for s in obs_shape), np.uint8)
-    kw = {k: v for k, v in dict(extractor_kwargs).items() if k not in ("pretrained", "weights")}
-    return build_extractor(extractor, space, **kw, **speed)
+    return build_concrete(extractor, obs_shape, **dict(extractor_kwargs), **speed)
 
 
 def calibrate(
@@ -468,7 +451,7 @@ def calibrate(
 
 def resolve_speed(
     extractor: str,
-    obs_shape: Sequence[int] = (1, 150, 150),
+    obs_shape: Sequence[int] = PAPER_OBS_SHAPE,
     precision: str = "fp32",
     channels_last: bool | str = False,
     device: Any = "auto",
@@ -499,11 +482,9 @@ def resolve_speed(
     ``calibration`` (timings, or None); ``cache_file``; and
     :func:`machine_info` (device, torch, cpu_capability, bf16_supported, threads...);
     ``fused_adam`` (the optimizer option, concrete) and ``optimizer`` (how it was
-    decided, :func:`drivefx_core.optim.resolve_fused_adam`): pass
+    decided, :func:`resolve_fused_adam`): pass
     :func:`policy_speed_kwargs` of the result to ``policy_kwargs`` for all of them.
     """
-    from drivefx_core.registry import get_registry
-
     check_speed_options(precision, channels_last, compile)
     batch_size = int(batch_size or CALIBRATION_BATCH)
     repeats = int(repeats or CALIBRATION_REPEATS)
@@ -534,8 +515,6 @@ def resolve_speed(
         prec, cl = cands[0]
         if "auto" in (precision, channels_last):
             source = "only-candidate"
-    from drivefx_core.optim import resolve_fused_adam
-
     fused, optimizer = resolve_fused_adam(
         fused_adam, name, obs_shape, dev, extractor_kwargs, use_cache=use_cache and not recalibrate
     )
@@ -558,18 +537,88 @@ def resolve_speed(
 
 
 
-# -- "auto" resolved once, at planning -------------------------------------------
+# -- the optimizer option: SB3's Adam or torch's fused Adam (drivefx_core.optim) ----------
 
-#: The speed options that accept "auto" (precision/channels_last: the extractor's,
-#: fused_adam: the optimizer's, drivefx_core.optim).
-AUTO_OPTIONS: tuple[str, ...] = ("precision", "channels_last", "fused_adam")
+#: Timed optimizer steps per variant in the fused_adam "auto" measurement (after one warm-up).
+FUSED_ADAM_REPEATS = 5
+
+
+def _adam_step_fns(params: Sequence[Any]) -> dict[str, Any]:
+    import torch
+
+    fns = {}
+    for fused in (False, True):
+        copies = [p.detach().clone().requires_grad_(True) for p in params]
+        for c in copies:
+            c.grad = torch.randn_like(c)
+        opt = torch.optim.Adam(copies, lr=3e-4, eps=SB3_ADAM_EPS, fused=fused or None)
+        fns["fused" if fused else "loop"] = opt.step
+    return fns
+
+
+def measure_fused_adam(
+    extractor: str,
+    obs_shape: Sequence[int] = PAPER_OBS_SHAPE,
+    device: Any = "auto",
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    repeats: int = FUSED_ADAM_REPEATS,
+) -> dict[str, Any]:
+    """Time Adam's step over ``extractor``'s parameters, SB3's loop against fused.
+
+    Returns ``{"fused_adam": bool, "seconds": {"loop": [...], "fused": [...]},
+    "params": n}``; fused wins only when its fastest step is more than
+    ``CALIBRATION_MARGIN`` faster than the loop's fastest.
+    """
+    dev = resolve_device(device)
+    module = _build(extractor, obs_shape, dict(extractor_kwargs or {})).to(dev)
+    params = [p for p in module.parameters() if p.requires_grad]
+    times = interleaved(_adam_step_fns(params), repeats, dev, warmup=1)
+    fused = min(times["fused"]) < (1.0 - CALIBRATION_MARGIN) * min(times["loop"])
+    return {"fused_adam": bool(fused), "seconds": times, "params": sum(p.numel() for p in params)}
+
+
+def resolve_fused_adam(
+    value: Any,
+    extractor: str,
+    obs_shape: Sequence[int] = PAPER_OBS_SHAPE,
+    device: Any = "auto",
+    extractor_kwargs: Mapping[str, Any] | None = None,
+    *,
+    use_cache: bool = True,
+) -> tuple[bool, dict[str, Any]]:
+    """``(fused, record)`` for the option ``value``; "auto" is measured once, then cached.
+
+    ``record`` says what ran: ``{"requested", "fused_adam", "source"
+    ("explicit" | "cache" | "measured"), "measurement"}``.
+    """
+    check_fused_adam(value)
+    if value != "auto":
+        return bool(value), {"requested": value, "fused_adam": bool(value), "source": "explicit",
+                             "measurement": None}
+    dev = resolve_device(device)
+    m = machine_info(dev)
+    fields = {"what": "fused_adam", "extractor": extractor,
+              "obs_shape": [int(s) for s in obs_shape],
+              "extractor_kwargs": _jsonable(dict(extractor_kwargs or {})),
+              **{k: m[k] for k in ("device", "device_name", "torch", "cpu_capability", "threads")}}
+    key = "optim-" + hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:20]
+    path = cache_path()
+    entry = _read_cache(path).get(key) if use_cache else None
+    source = "cache"
+    if not entry or "fused_adam" not in entry:
+        entry = {**measure_fused_adam(extractor, obs_shape, dev, extractor_kwargs), "key": fields}
+        source = "measured"
+        if use_cache:
+            _write_cache_entry(path, key, entry)
+    fused = bool(entry["fused_adam"])
+    return fused, {"requested": value, "fused_adam": fused, "source": source, "measurement": entry}
+
+
+# -- "auto" resolved once, at planning -------------------------------------------
 
 #: What a recorded decision depends on besides the model and its options: a
 #: decision is reused only on a machine with the same facts.
 _DECISION_MACHINE_KEYS: tuple[str, ...] = ("device", "device_name", "torch", "cpu_capability", "threads")
-
-#: Extractor options that are not backbone options (what the calibration builds with).
-_NOT_BUILD_OPTIONS = frozenset({"pretrained", "weights", "precision", "channels_last", "compile", "fused_adam"})
 
 
 def speed_request(extractor_kwargs: Mapping[str, Any]) -> dict[str, Any]:
@@ -608,7 +657,7 @@ def resolve_auto_options(
     if recorded and recorded.get("request") == request and recorded.get("machine") == machine:
         concrete, source = dict(recorded["concrete"]), "study record"
     else:
-        build_kw = {k: v for k, v in extractor_kwargs.items() if k not in _NOT_BUILD_OPTIONS}
+        build_kw = {k: v for k, v in extractor_kwargs.items() if k not in NOT_BUILD_OPTIONS}
         with threads(torch_threads or None):
             settings = resolve_speed(
                 extractor, obs_shape,
@@ -629,6 +678,7 @@ def resolve_auto_options(
 __all__ = [
     "AUTO_OPTIONS",
     "CACHE_ENV_VAR",
+    "FUSED_ADAM_REPEATS",
     "PRECISIONS",
     "SPEED_DEFAULTS",
     "bf16_supported",
@@ -639,9 +689,11 @@ __all__ = [
     "cpu_capability",
     "interleaved",
     "machine_info",
+    "measure_fused_adam",
     "policy_speed_kwargs",
     "resolve_auto_options",
     "resolve_device",
+    "resolve_fused_adam",
     "resolve_speed",
     "set_threads",
     "speed_request",

@@ -34,17 +34,24 @@ import tempfile
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 from drivefx_core.baselines import LABELS as SCRIPTED_LABELS
-from drivefx_core.baselines import UNTRAINED_FILE, paired_improvement, read_baselines
+from drivefx_core.baselines import (
+    UNTRAINED_FILE,
+    ensure_baselines,
+    paired_improvement,
+    read_baselines,
+)
 from drivefx_core.config import (
     PAPER_EXTRACTORS,
     Config,
     check_device,
     check_trial_seed,
+    deep_merge,
     fingerprint_settings,
     load_config,
+    normalise_overrides,
     resolve_rollout,
 )
 from drivefx_core.errors import (
@@ -55,9 +62,17 @@ from drivefx_core.errors import (
     disk_full_cause,
     disk_full_message,
 )
-from drivefx_core.evaluation import Evaluation, env_options
-from drivefx_core.integrity import check_trial
+from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
+from drivefx_core.executors import Executor, LocalExecutor, resolve_executor
+from drivefx_core.extractor import (
+    CORE_OPTIONS,
+    DrivefxExtractor,
+    loading_saved_model,
+    policy_kwargs,
+)
+from drivefx_core.integrity import check_trial, model_problem, move_aside
 from drivefx_core.interrupt import stop_on_signals
+from drivefx_core.model.weights import locate_weights
 from drivefx_core.provenance import (
     atomic_write_json,
     atomic_write_text,
@@ -70,6 +85,8 @@ from drivefx_core.provenance import (
     read_json,
     versions,
 )
+from drivefx_core.registry import get_registry
+from drivefx_core.scenarios import get_scenario, make_env
 from drivefx_core.speed import resolve_auto_options
 from drivefx_core.trial import (
     TrialResult,
@@ -90,32 +107,6 @@ LOCK_FILE = "study.lock"
 STUDY_FORMAT = 1
 
 ConfigSource = str | os.PathLike | Config | Mapping[str, Any] | None
-
-
-# -- executors ---------------------------------------------------------------
-
-
-class Executor(Protocol):
-    """Runs trials. Each must be run with :func:`drivefx_core.trial.run_trial` (same folders)."""
-
-    def run(
-        self, specs: Sequence[TrialSpec], on_result: Callable[[TrialResult], None] | None = None
-    ) -> list[TrialResult]: ...
-
-
-class LocalExecutor:
-    """Run trials one after another in this process."""
-
-    def run(
-        self, specs: Sequence[TrialSpec], on_result: Callable[[TrialResult], None] | None = None
-    ) -> list[TrialResult]:
-        results = []
-        for spec in specs:
-            res = run_trial(spec)
-            results.append(res)
-            if on_result is not None:
-                on_result(res)
-        return results
 
 
 # -- planning and validation -------------------------------------------------
@@ -167,8 +158,6 @@ def build_config(
     else:
         base, path = None, config
     if base is not None:
-        from drivefx_core.config import deep_merge, normalise_overrides
-
         Config.from_dict(base, source="config")
         merged = deep_merge(base, normalise_overrides(overrides)) if overrides else base
         return load_config(None, sets, merged, flags)
@@ -214,9 +203,6 @@ def check_out_dir(out: str | os.PathLike, *, what: str = "output folder") -> Pat
 
 
 def _check_option_names(name: str, kwargs: Mapping[str, Any]) -> None:
-    from drivefx_core.extractor import CORE_OPTIONS
-    from drivefx_core.registry import get_registry
-
     spec = get_registry().get(name)
     accepted = list(CORE_OPTIONS) + sorted(spec.options)
     for key in kwargs:
@@ -234,10 +220,6 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
     The registry name, option names (``policy_kwargs``), pretrained weights on disk,
     and one real build on the scenario's observation space (factories check values).
     """
-    from drivefx_core.extractor import DrivefxExtractor, loading_saved_model, policy_kwargs
-    from drivefx_core.registry import get_registry
-    from drivefx_core.weights import locate_weights
-
     spec = get_registry().get(name)
     _check_option_names(spec.name, kwargs)
     checked = dict(kwargs)
@@ -265,8 +247,6 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
 
 
 def _observation_space(config: Config) -> Any:
-    from drivefx_core.scenarios import make_env
-
     env = make_env(config.env.scenario, **env_options(config.env.stack_size, config.env.config))
     try:
         return env.observation_space
@@ -315,11 +295,9 @@ def plan_study(
         "study.jobs": jobs,
     }
     cfg = build_config(config, sets=sets, overrides=overrides, flags=flags)
-    from drivefx_core.scenarios import get_scenario
 
     cfg.env.scenario = get_scenario(cfg.env.scenario).name
     cfg, notices = resolve_rollout(cfg)
-    from drivefx_core.registry import get_registry
 
     registry = get_registry()
     names = []
@@ -544,7 +522,6 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
     old = read_json(path)
     if not isinstance(old, dict):
         if path.exists():  # damaged (plan_study checked the trial folders): keep it aside
-            from drivefx_core.integrity import move_aside
 
             move_aside(plan.out, STUDY_FILE)
         old = plan.recovered
@@ -595,23 +572,6 @@ def _study_lock(out: Path):
                 path.unlink()
 
 
-def _executor(executor: Executor | str | None, progress: bool = False, jobs: int = 1,
-              n_envs: int = 1) -> Executor:
-    """The executor to use; the local one runs ``study.jobs`` trials at once (0 = auto)."""
-    if isinstance(executor, str):
-        from drivefx_core.executors import make_executor
-
-        executor = make_executor(executor, progress=progress)
-    executor = executor or LocalExecutor()
-    if type(executor) is LocalExecutor and jobs != 1:
-        from drivefx_core.executors.pool import LocalPoolExecutor, resolve_jobs
-
-        n = resolve_jobs("auto" if jobs == 0 else jobs, n_envs)
-        if n > 1:
-            return LocalPoolExecutor(n)
-    return executor
-
-
 def run_study(
     plan: StudyPlan,
     executor: Executor | str | None = None,
@@ -622,7 +582,7 @@ def run_study(
     The local executor (the default) runs ``study.jobs`` trials at once, each in its own
     process (:class:`drivefx_core.executors.pool.LocalPoolExecutor`).
     """
-    executor = _executor(executor, jobs=plan.config.study.jobs, n_envs=plan.config.train.n_envs)
+    executor = resolve_executor(executor, jobs=plan.config.study.jobs, n_envs=plan.config.train.n_envs)
     try:
         write_study_record(plan)
         with stop_on_signals(), _study_lock(plan.out):
@@ -645,8 +605,6 @@ def run_study(
 
 def _scripted_baselines(out: Path) -> None:
     """Random-steering and lane-keeper rows (cached in baselines.json); a failure only warns."""
-    from drivefx_core.baselines import ensure_baselines
-
     try:
         ensure_baselines(out)
     except Exception as exc:  # a baseline must never cost a finished study its summary
@@ -687,7 +645,7 @@ def compare(
         (:mod:`drivefx_core.executors`; docs/scaling.md).
     :param jobs: local executor: trials at once, each in its own process (``study.jobs``; 0 = auto).
     """
-    executor = _executor(executor, progress)  # before planning: a missing Ray fails fast
+    executor = resolve_executor(executor, progress)  # before planning: a missing Ray fails fast
     plan = plan_study(
         extractors, steps=steps, seeds=seeds, scenario=scenario, out=out, config=config,
         sets=sets, overrides=overrides, pretrained=pretrained,
@@ -717,8 +675,6 @@ def plan_train(
     seed = check_trial_seed(0 if seed is None else seed)
     cfg = build_config(config, sets=sets, overrides=overrides,
                        flags={"train.steps": steps, "env.scenario": scenario})
-    from drivefx_core.registry import get_registry
-    from drivefx_core.scenarios import get_scenario
 
     cfg.env.scenario = get_scenario(cfg.env.scenario).name
     check_device(cfg.ppo.device)  # trains here: a missing GPU is an error, not a CPU run
@@ -1052,9 +1008,6 @@ def evaluate_run(
     """Evaluate ``run``'s ``model.zip`` on its scenario and evaluation seeds (``drivefx evaluate``)."""
     from stable_baselines3 import PPO
 
-    from drivefx_core.evaluation import eval_seeds, evaluate
-    from drivefx_core.extractor import loading_saved_model
-
     run = Path(run).expanduser()
     if not run.is_dir():
         raise ConfigError(f"run {str(run)!r} is not a folder; pass a trial folder (it holds model.zip).")
@@ -1071,7 +1024,6 @@ def evaluate_run(
             f"{str(run)!r} has no model.zip (training did not finish); rerun its train/compare "
             "command to resume it."
         )
-    from drivefx_core.integrity import model_problem
 
     status = read_json(run / "status.json")
     expected = ((status or {}).get("checksums") or {}).get("model.zip") if isinstance(status, dict) else None

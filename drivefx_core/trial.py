@@ -37,6 +37,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivefx_core.baselines import UNTRAINED_FILE, evaluate_untrained  # noqa: F401  (a trial file)
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, check_device, fingerprint_settings
 from drivefx_core.errors import (
     ConfigError,
@@ -46,20 +47,24 @@ from drivefx_core.errors import (
     disk_full_message,
 )
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
+from drivefx_core.extractor import DrivefxExtractor, loading_saved_model, policy_kwargs
 from drivefx_core.integrity import check_trial, move_aside, rebuilt_status, sha256_file
 from drivefx_core.interrupt import Interrupted, stop_on_signals
 from drivefx_core.interrupt import describe as describe_interrupt
 from drivefx_core.interrupt import received as received_signal
+from drivefx_core.progress import RichProgressCallback, progress_enabled
 from drivefx_core.provenance import (
     atomic_save_model,
     atomic_write_json,
     atomic_write_text,
+    diff_keys,
     fingerprint,
     format_command,
     now_iso,
     read_json,
     versions,
 )
+from drivefx_core.scenarios import make_env, make_vec_env
 
 FORMAT_VERSION = 1
 CONFIG_FILE = "config.json"
@@ -73,7 +78,6 @@ PROGRESS_FILE = "progress.csv"
 PROGRESS_BEFORE_FILE = "progress.resumed.csv"
 ERROR_FILE = "error.txt"
 CHECKPOINT_DIR = "checkpoints"
-UNTRAINED_FILE = "evaluation_untrained.json"
 # eval_curve.csv rows a resume keeps (up to the checkpoint); "final" is written again
 CURVE_KEPT = ("untrained", "periodic")
 _CKPT_RE = re.compile(r"^step_(\d+)\.zip$")
@@ -264,8 +268,6 @@ def check_trial_folder(spec: TrialSpec) -> None:
             "from a backup, or move the folder aside to train this trial again."
         )
     if old.get("fingerprint") != spec.fingerprint:
-        from drivefx_core.provenance import diff_keys
-
         diffs = diff_keys(old.get("settings", {}), spec.settings())
         what = "; ".join(diffs[:3]) + (f"; +{len(diffs) - 3} more" if len(diffs) > 3 else "")
         raise ConfigError(
@@ -488,8 +490,6 @@ class _TrialRun:
                               error=f"stopped by {why}{where}; rerun the same command to resume")
 
     def write_static_files(self, *, command: bool = True) -> None:
-        from drivefx_core.extractor import DrivefxExtractor
-
         spec, cfg = self.spec, self.cfg
         seeds = {
             "trial": spec.seed,
@@ -533,8 +533,6 @@ class _TrialRun:
 
     def evaluate_untrained(self, model: Any, eval_env: Any) -> None:
         """Evaluate the network before learning: evaluation_untrained.json and the curve's step 0."""
-        from drivefx_core.baselines import evaluate_untrained
-
         t0 = time.perf_counter()
         self.write_status(phase="evaluating untrained")
         record = evaluate_untrained(model, self.out, self.spec.config, eval_env)
@@ -579,8 +577,6 @@ class _TrialRun:
         from stable_baselines3 import PPO
         from stable_baselines3.common.utils import set_random_seed
 
-        from drivefx_core.extractor import loading_saved_model, policy_kwargs
-
         spec, cfg = self.spec, self.cfg
         env_seed = train_env_seed(spec.seed)
         for _steps, path in checkpoints(self.out):
@@ -608,10 +604,6 @@ class _TrialRun:
         from stable_baselines3 import PPO
         from stable_baselines3.common.callbacks import CallbackList
         from stable_baselines3.common.logger import configure
-
-        from drivefx_core.extractor import loading_saved_model
-        from drivefx_core.progress import RichProgressCallback, progress_enabled
-        from drivefx_core.scenarios import make_env, make_vec_env
 
         spec, cfg = self.spec, self.cfg
         check_device(cfg.ppo.device)  # on the machine that trains: no silent CPU fallback

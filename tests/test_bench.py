@@ -1,4 +1,4 @@
-"""``drivefx bench`` and drivefx_core.bench: every number is measured and well-formed.
+"""``drivefx bench`` and drivefx_core.measure.bench: every number is measured and well-formed.
 
 Tiny budgets throughout; no speed is asserted, only that measurements are
 positive, complete and that bad input is refused before anything runs.
@@ -11,9 +11,10 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from drivefx_core import bench, policy_kwargs
+from drivefx_core import policy_kwargs
 from drivefx_core.cli.main import cli
 from drivefx_core.errors import UnknownExtractorError
+from drivefx_core.measure import bench
 
 
 @pytest.fixture(autouse=True)

@@ -1,4 +1,4 @@
-"""``drivefx bench``: measured cost of extractors, scenario envs and end-to-end PPO."""
+"""``drivefx bench``: parse the options, print the tables (the engine: :mod:`drivefx_core.measure.bench`)."""
 
 from __future__ import annotations
 
@@ -11,16 +11,12 @@ import click
 from rich.console import Console
 from rich.table import Table
 
-from drivefx_core.bench import TRAIN_BATCH
 from drivefx_core.errors import ConfigError
 from drivefx_core.introspect import human
+from drivefx_core.measure.bench import TRAIN_BATCH, run_bench
+from drivefx_core.provenance import atomic_write_text
 
 CHANNELS_LAST = {"false": False, "true": True, "auto": "auto"}
-
-
-def _positive(name: str, value: int | None) -> None:
-    if value is not None and value < 1:
-        raise ConfigError(f"{name}={value} must be a positive integer.")
 
 
 def _mb(mem: dict[str, Any] | None) -> str:
@@ -41,95 +37,6 @@ def _check_out_file(out: str) -> None:
         raise ConfigError(f"--out {out!r}: folder {str(folder)!r} does not exist; create it or pick another path.")
     if not os.access(folder, os.W_OK):
         raise ConfigError(f"--out {out!r}: folder {str(folder)!r} is not writable; pick another path.")
-
-
-def run_bench(
-    names: tuple[str, ...] = (),
-    *,
-    scenario: str = "paper",
-    device: str = "auto",
-    precision: str = "fp32",
-    channels_last: bool | str = False,
-    compile: bool = False,
-    fused_adam: bool | str = False,
-    threads: int | None = None,
-    repeats: int | None = None,
-    quick: bool = False,
-    env: bool = True,
-    ppo: bool = True,
-    memory: bool = True,
-    max_envs: int | None = None,
-    ppo_envs: int = 1,
-    ppo_rollout: int | None = None,
-    log=None,
-) -> dict[str, Any]:
-    """Everything ``drivefx bench`` measures, as a JSON-able dict (arguments checked first)."""
-    from drivefx_core import bench
-    from drivefx_core.optim import check_fused_adam
-    from drivefx_core.scenarios import get_scenario
-    from drivefx_core.speed import (
-        check_speed_options,
-        machine_info,
-        resolve_device,
-        resolve_speed,
-        set_threads,
-    )
-
-    # -- validate everything before measuring anything
-    extractors = bench.resolve_names(names)
-    scenario = get_scenario(scenario).name
-    check_speed_options(precision, channels_last, compile)
-    check_fused_adam(fused_adam)
-    for n, v in (("--repeats", repeats), ("--max-envs", max_envs), ("--ppo-envs", ppo_envs),
-                 ("--ppo-rollout", ppo_rollout), ("--threads", threads)):
-        _positive(n, v)
-    from drivefx_core.config import check_device
-
-    check_device(device, "--device")  # one line for 'banana' or a GPU this machine lacks
-    dev = resolve_device(device)
-    if threads:
-        set_threads(threads)
-    repeats = repeats or (2 if quick else 5)
-    max_envs = max_envs or (os.cpu_count() or 1)
-    rollout = ppo_rollout or (64 if quick else 128)
-    env_steps = 40 if quick else 200
-    obs_shape = bench.scenario_obs_shape(scenario)
-    log = log or (lambda msg: None)
-
-    result: dict[str, Any] = {
-        "scenario": scenario,
-        "obs_shape": list(obs_shape),
-        "requested_speed": {"precision": precision, "channels_last": channels_last, "compile": compile,
-                            "fused_adam": fused_adam},
-        "repeats": repeats,
-        "quick": quick,
-        "machine": machine_info(dev),
-        "extractors": [],
-        "env": [],
-        "ppo": [],
-    }
-    speeds: dict[str, dict[str, Any]] = {}
-    for name in extractors:
-        log(f"extractor {name} ...")
-        speeds[name] = resolve_speed(name, obs_shape, precision, channels_last, dev, compile=compile,
-                                     fused_adam=fused_adam)
-        result["extractors"].append(
-            bench.bench_extractor(name, obs_shape, device=dev, repeats=repeats,
-                                  speed=speeds[name], memory=memory)
-        )
-        result["extractors"][-1]["speed_settings"] = speeds[name]
-    if env:
-        for n in range(1, max_envs + 1):
-            log(f"env {scenario} x{n} ...")
-            result["env"].append(bench.env_throughput(scenario, n, env_steps, repeats=1 if quick else 2))
-    if ppo:
-        for name in extractors:
-            log(f"ppo {name} ...")
-            result["ppo"].append(
-                bench.ppo_throughput(name, scenario, n_envs=ppo_envs, rollout=rollout, device=dev,
-                                     speed=speeds[name])
-            )
-    return result
 
 
 def print_tables(result: dict[str, Any], console: Console) -> None:
@@ -215,8 +122,6 @@ def bench_command(names, scenario, device, precision, channels_last, compile_, f
     )
     text = json.dumps(result, indent=2)
     if out:
-        from drivefx_core.provenance import atomic_write_text
-
         try:
             atomic_write_text(out, text + "\n")
         except OSError as exc:  # the disk filled up meanwhile: the results still reach stdout

@@ -15,9 +15,9 @@ from rich.table import Table
 from drivefx_core.errors import ConfigError, DrivefxError
 from drivefx_core.extractor import DrivefxExtractor
 from drivefx_core.introspect import count_parameters, flops_per_observation, human
+from drivefx_core.model.weights import candidate_files
 from drivefx_core.registry import get_registry
 from drivefx_core.spec import ExtractorSpec
-from drivefx_core.weights import candidate_files
 
 #: what ``describe`` accepts: drivefx observations are at most this large (scenarios/envs.py)
 MAX_STACK = 64

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from drivefx_core.cli.study import positive_int
+from drivefx_core.cli.common import positive_int
 
 
 @click.command("report")

@@ -6,7 +6,7 @@ import math
 
 import click
 
-from drivefx_core.cli.study import positive_int
+from drivefx_core.cli.common import console, positive_int
 
 
 def _fmt(x, nd: int = 1) -> str:
@@ -39,7 +39,6 @@ def _table(matrix: dict, metric: str = "survival_s"):
 def run_and_print(study, *, episodes=None, perturb=(), scenarios=None, quick=False, jobs=1, reps=None,
                   report=True) -> dict:
     """Plan (everything checked first), fill the cells, print the matrix, rebuild the report."""
-    from drivefx_core.cli.study import _console
     from drivefx_core.robustness import plan_robustness, run_robustness
 
     plan = plan_robustness(study, episodes=episodes, perturb=perturb, scenarios=scenarios, quick=quick)
@@ -56,7 +55,7 @@ def run_and_print(study, *, episodes=None, perturb=(), scenarios=None, quick=Fal
                 if run["evaluated_cells"] else "")
     click.echo(f"Cells: {run['computed']} computed, {run['cached']} reused{per_cell}; "
                f"{run['wall_seconds']:.1f} s in all.")
-    _console().print(_table(matrix))
+    console().print(_table(matrix))
     click.echo(f"Matrix: {plan.out}/matrix.csv, {plan.out}/matrix.json")
     if report:
         from drivefx_core.report import report_after_compare

@@ -8,27 +8,14 @@ from __future__ import annotations
 
 import os
 import sys
-from collections.abc import Sequence
 from typing import Any
 
 import click
 
+from drivefx_core.cli.common import console, echo_notices, positive_int
 from drivefx_core.errors import ConfigError, DrivefxError
 
 _SET_HELP = "Override one config key, e.g. --set ppo.learning_rate=1e-4 (repeatable; docs/configuration.md)."
-
-
-def positive_int(value: str | None, what: str) -> int | None:
-    """Parse an integer option ourselves, so a bad value is a one-line error."""
-    if value is None:
-        return None
-    try:
-        number = int(str(value).replace("_", ""))
-    except ValueError:
-        raise ConfigError(f"{what} must be a positive integer, got {value!r}.") from None
-    if number < 1:
-        raise ConfigError(f"{what} must be a positive integer, got {value!r}.")
-    return number
 
 
 def _seed(value: str | None) -> int | None:
@@ -38,19 +25,6 @@ def _seed(value: str | None) -> int | None:
         return int(value)
     except ValueError:
         raise ConfigError(f"--seed must be an integer in [0, 999], got {value!r}.") from None
-
-
-def _console():
-    from rich.console import Console
-
-    console = Console()
-    # not a terminal (a pipe, a log file): do not squeeze the table into 80 columns
-    return console if console.is_terminal else Console(width=160)
-
-
-def _echo_notices(notices: Sequence[str]) -> None:
-    for n in notices:
-        click.echo(f"Notice: {n}")
 
 
 def _fmt(x: Any, nd: int = 2) -> str:
@@ -95,7 +69,7 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
         extractor, steps=positive_int(steps, "--steps"), seed=_seed(seed), scenario=scenario, out=out,
         config=config_file, sets=sets, command=sys.argv, progress=progress,
     )
-    _echo_notices(spec.notices)
+    echo_notices(spec.notices)
     from drivefx_core.integrity import check_trial
 
     damage = check_trial(spec.out)
@@ -169,7 +143,7 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
         from drivefx_core.config import check_device
 
         check_device(plan.config.ppo.device)
-    _echo_notices(plan.notices)
+    echo_notices(plan.notices)
     for line in plan.repairs:
         click.echo(f"Repair: {line}")
     n, todo = len(plan.specs), len(plan.pending)
@@ -179,8 +153,8 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
         f"{n - todo} done already, {todo} to run."
     )
     summary = run_study(plan, executor, on_result=lambda r: click.echo(_result_line(r)))
-    console = _console()
-    console.print(summary.rich_table())
+    con = console()
+    con.print(summary.rich_table())
     click.echo(f"Summary: {plan.out}/summary.csv, {plan.out}/summary.md")
     if click.get_current_context().meta.get("drivefx.robustness"):  # --robustness: before the report
         from drivefx_core.cli.robustness import robustness_after_compare
@@ -229,8 +203,8 @@ def evaluate_command(run, episodes, out, scenario, perturb):
     for e in ev.episodes:
         table.add_row(str(e.seed), str(e.steps), f"{e.survival_s:.1f}", f"{e.episode_return:.2f}",
                       e.termination_reason)
-    console = _console()
-    console.print(table)
+    con = console()
+    con.print(table)
     click.echo(
         f"mean return {ev.mean_return:.3f} (sd {ev.std_return:.3f}), mean survival "
         f"{ev.mean_survival_s:.2f} s, crash rate {ev.crash_rate:.2f}, off-road rate {ev.off_road_rate:.2f}"

@@ -1,6 +1,8 @@
 """Executors: where the trials of a study run.
 
-* ``local`` (:class:`drivefx_core.study.LocalExecutor`): one after another in this process.
+* ``local`` (:class:`drivefx_core.executors.local.LocalExecutor`): one after another in this
+  process, or ``study.jobs`` at once, one process each
+  (:class:`drivefx_core.executors.pool.LocalPoolExecutor`).
 * ``ray`` (:class:`drivefx_core.executors.ray_executor.RayExecutor`): one Ray task per
   trial on a local or multi-node Ray cluster (the ``drivefx[ray]`` extra; docs/scaling.md).
 
@@ -13,6 +15,7 @@ from __future__ import annotations
 from typing import Any
 
 from drivefx_core.errors import ConfigError, did_you_mean
+from drivefx_core.executors.local import Executor, LocalExecutor
 
 EXECUTORS = ("local", "ray")
 
@@ -61,15 +64,31 @@ def make_executor(
                 f"{', '.join(given)} {'needs' if len(given) == 1 else 'need'} --executor ray "
                 "(the local executor runs trials one after another in this process)."
             )
-        from drivefx_core.study import LocalExecutor
-
         return LocalExecutor()
     cpus_per_trial = _number(cpus_per_trial, "--cpus-per-trial", zero=False)
     gpus_per_trial = _number(gpus_per_trial, "--gpus-per-trial", zero=True)
+    # imported here: the Ray executor is optional (the drivefx[ray] extra)
     from drivefx_core.executors.ray_executor import RayExecutor
 
     return RayExecutor(address=address, cpus_per_trial=cpus_per_trial,
                        gpus_per_trial=gpus_per_trial, progress=progress)
 
 
-__all__ = ["EXECUTORS", "make_executor"]
+def resolve_executor(executor: Executor | str | None, progress: bool = False, jobs: int = 1,
+              n_envs: int = 1) -> Executor:
+    """The executor to use; the local one runs ``study.jobs`` trials at once (0 = auto)."""
+    if isinstance(executor, str):
+        executor = make_executor(executor, progress=progress)
+    executor = executor or LocalExecutor()
+    if type(executor) is LocalExecutor and jobs != 1:
+        # imported here, not at the top: `python -m drivefx_core.executors.pool` runs that
+        # module as __main__, which must not be in sys.modules already
+        from drivefx_core.executors.pool import LocalPoolExecutor, resolve_jobs
+
+        n = resolve_jobs("auto" if jobs == 0 else jobs, n_envs)
+        if n > 1:
+            return LocalPoolExecutor(n)
+    return executor
+
+
+__all__ = ["EXECUTORS", "Executor", "LocalExecutor", "make_executor", "resolve_executor"]

@@ -13,7 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from drivefx_core.config import Config
+from drivefx_core.evaluation import env_options, policy_frequency, termination_reason
+from drivefx_core.extractor import loading_saved_model
 from drivefx_core.report.attention import AttentionRecorder, normalise, upsample
+from drivefx_core.scenarios import get_scenario, make_env
 
 MAX_FRAMES = 60
 FRAME_SIZE = 150
@@ -66,18 +70,8 @@ def load_model(path: str | Path) -> Any:
     """``PPO.load`` on the CPU inside ``loading_saved_model()`` (pretrained files not needed)."""
     from stable_baselines3 import PPO
 
-    from drivefx_core.extractor import loading_saved_model
-
     with loading_saved_model():
         return PPO.load(Path(path), device="cpu")
-
-
-def _reason(info: dict[str, Any], terminated: bool, truncated: bool) -> str:
-    if info.get("termination_reason"):
-        return str(info["termination_reason"])
-    if info.get("crashed"):
-        return "crash"
-    return "time_limit" if truncated and not terminated else "other"
 
 
 def play_episode(model: Any, config: dict[str, Any], seed: int, deterministic: bool = True,
@@ -87,19 +81,10 @@ def play_episode(model: Any, config: dict[str, Any], seed: int, deterministic: b
     Attention maps are recorded when the policy's extractor has ``SpatialAttention`` modules.
     At most ``max_kept`` frames (evenly spaced steps) are kept, however long the episode.
     """
-    from drivefx_core.config import Config
-    from drivefx_core.evaluation import env_options
-    from drivefx_core.scenarios import make_env
-
     cfg = Config.from_dict(config)
     env = make_env(cfg.env.scenario, **env_options(cfg.env.stack_size, cfg.env.config))
     try:
-        try:
-            freq = float(env.unwrapped.config["policy_frequency"])
-        except (AttributeError, KeyError, TypeError):
-            from drivefx_core.scenarios import get_scenario
-
-            freq = float(get_scenario(cfg.env.scenario).policy_frequency)
+        freq = policy_frequency(env, get_scenario(cfg.env.scenario))
         ep = Episode(seed=int(seed), policy_frequency=freq)
         extractor = model.policy.pi_features_extractor
         with AttentionRecorder(extractor) as rec:
@@ -114,7 +99,7 @@ def play_episode(model: Any, config: dict[str, Any], seed: int, deterministic: b
                 ep.rewards.append(float(reward))
                 if max_steps is not None and len(ep.rewards) >= max_steps:
                     break
-        ep.termination_reason = _reason(info, terminated, truncated)
+        ep.termination_reason = termination_reason(info, terminated, truncated)
         return ep
     finally:
         env.close()

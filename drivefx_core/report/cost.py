@@ -4,7 +4,7 @@ Each extractor is rebuilt (random weights, pretrained files not read) with the
 options its trials used, on the study's observation space, in fp32 eager mode
 (the speed options precision/channels_last/compile are dropped: they change the
 time, not the network). Latency is the median wall time of a batch-1 forward
-under ``no_grad`` in eval mode on the CPU (``drivefx_core.bench.latency_fn``),
+under ``no_grad`` in eval mode on the CPU (``drivefx_core.measure.bench.latency_fn``),
 after warm-up calls; it depends on the machine and its load, so compare the
 arms of one report, not numbers across reports.
 """
@@ -38,7 +38,7 @@ def observation_space(study: StudyData, trial_config: Mapping[str, Any] | None =
 
 def _latency_fn(module, obs_shape, device: str) -> Callable[[], Any]:
     try:
-        from drivefx_core.bench import latency_fn
+        from drivefx_core.measure.bench import latency_fn
     except ImportError:  # pragma: no cover - bench is part of core
         import torch
 

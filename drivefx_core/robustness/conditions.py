@@ -22,10 +22,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import drivefx_core.robustness.perturbations as P
 from drivefx_core.config import Config
 from drivefx_core.errors import ConfigError
 from drivefx_core.provenance import read_json
-from drivefx_core.robustness import perturbations as P
 
 IN_DISTRIBUTION = "in_distribution"
 #: env config keys that carry over to another scenario (the rest is scenario-specific)

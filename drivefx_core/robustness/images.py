@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
+import drivefx_core.robustness.perturbations as P
 from drivefx_core.config import EVAL_SEED_FLOOR
-from drivefx_core.robustness import perturbations as P
 
 EXAMPLE_STEPS = 5
 #: bump when the figure changes: cached example grids are redrawn

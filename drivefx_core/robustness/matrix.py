@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import drivefx_core.robustness.perturbations as P
 from drivefx_core.errors import ConfigError
 from drivefx_core.provenance import (
     atomic_write_json,
@@ -42,7 +43,6 @@ from drivefx_core.provenance import (
     now_iso,
     read_json,
 )
-from drivefx_core.robustness import perturbations as P
 from drivefx_core.robustness.conditions import (
     IN_DISTRIBUTION,
     Condition,

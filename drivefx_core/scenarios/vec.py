@@ -7,6 +7,7 @@ import os
 from typing import Any
 
 from drivefx_core.errors import ConfigError
+from drivefx_core.scenarios.make import check_options, make_env
 from drivefx_core.scenarios.registry import DEFAULT_SCENARIO, get_scenario
 
 #: info keys SB3's Monitor copies into ``info["episode"]`` at the end of an episode.
@@ -21,8 +22,6 @@ def make_monitored_env(
     Module level (picklable by reference), so SubprocVecEnv workers can build it.
     """
     from stable_baselines3.common.monitor import Monitor
-
-    from drivefx_core.scenarios import make_env
 
     env = make_env(name, seed=seed, **options)
     if seed is not None:
@@ -57,8 +56,6 @@ def make_vec_env(
             f"seed={seed!r} is not valid: make_vec_env seeds env i with seed + i, so it must be "
             f"an integer; pass e.g. seed=0."
         )
-    from drivefx_core.scenarios import check_options
-
     check_options(options)
     if monitor_dir is not None:
         os.makedirs(monitor_dir, exist_ok=True)

@@ -47,12 +47,22 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drivefx_core.errors import UnknownExtractorError
+from drivefx_core.config import check_device
+from drivefx_core.errors import ConfigError, UnknownExtractorError
+from drivefx_core.extractor import build_extractor, policy_kwargs
+from drivefx_core.introspect import count_parameters, flops_per_observation
+from drivefx_core.options import check_fused_adam, check_speed_options
+from drivefx_core.registry import get_registry
+from drivefx_core.scenarios import get_scenario, make_vec_env
+from drivefx_core.scenarios.rendering import ensure_headless_video_driver
 from drivefx_core.speed import (
     SPEED_DEFAULTS,
     interleaved,
+    machine_info,
     policy_speed_kwargs,
     resolve_device,
+    resolve_speed,
+    set_threads,
     speed_kwargs,
     synchronize,
     time_call,
@@ -75,8 +85,6 @@ def resolve_names(names: Sequence[str] = ()) -> list[str]:
     An unknown plain name raises the registry's one-line error; a pattern that
     matches nothing raises :class:`UnknownExtractorError` too.
     """
-    from drivefx_core.registry import get_registry
-
     reg = get_registry()
     if not names:
         names = DEFAULT_EXTRACTORS
@@ -96,8 +104,6 @@ def resolve_names(names: Sequence[str] = ()) -> list[str]:
 
 def scenario_obs_shape(scenario: str = "paper", stack_size: int | None = None) -> tuple[int, int, int]:
     """``(stack, H, W)`` of a scenario's observation (without making the env)."""
-    from drivefx_core.scenarios import get_scenario
-
     obs = get_scenario(scenario).env_config()["observation"]
     w, h = obs["observation_shape"]
     return (int(stack_size or obs.get("stack_size", 1) or 1), int(h), int(w))
@@ -150,17 +156,10 @@ def measure_memory(
     }
     if dev.type == "cuda":
         return _memory_worker(args)
-    env = dict(os.environ)
-    env.setdefault("SDL_VIDEODRIVER", "offscreen")
-    proc = subprocess.run(
-        [sys.executable, "-m", "drivefx_core.bench", "memory-worker", json.dumps(args)],
-        capture_output=True, text=True, timeout=timeout, env=env,
-    )
-    for line in reversed(proc.stdout.strip().splitlines()):
-        if line.startswith("{"):
-            return json.loads(line)
-    err = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-    return {"error": f"memory worker failed (exit {proc.returncode}): {err}"}
+    try:
+        return _run_worker("memory-worker", args, None, timeout)
+    except WorkerFailed as exc:
+        return {"error": f"memory worker failed (exit {exc.returncode}): {exc.detail}"}
 
 
 def _proc_status_mb(field: str) -> float | None:
@@ -193,9 +192,6 @@ def _maxrss_mb() -> float:
 
 def _memory_worker(args: Mapping[str, Any]) -> dict[str, Any]:
     import torch
-
-    from drivefx_core.extractor import build_extractor
-    from drivefx_core.registry import get_registry
 
     get_registry().get(args["extractor"])  # plugin imports are not the model's memory
     dev = resolve_device(args["device"])
@@ -244,9 +240,6 @@ def bench_extractor(
     ``speed``: the resolved speed settings (:func:`~drivefx_core.speed.resolve_speed`),
     default fp32 / NCHW / eager.
     """
-    from drivefx_core.extractor import build_extractor
-    from drivefx_core.introspect import count_parameters, flops_per_observation
-
     dev = resolve_device(device)
     kw = dict(extractor_kwargs or {})
     skw = speed_kwargs(speed) if speed else dict(SPEED_DEFAULTS)
@@ -289,8 +282,6 @@ def bench_extractor(
 
 def _stock_env(env_id: str, config: Mapping[str, Any], seed: int):
     """A stock highway-env env (module level: SubprocVecEnv workers pickle it by reference)."""
-    from drivefx_core.scenarios.rendering import ensure_headless_video_driver
-
     ensure_headless_video_driver()
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers the ids)
@@ -304,8 +295,6 @@ def _stock_env(env_id: str, config: Mapping[str, Any], seed: int):
 
 def stock_config(scenario: str = "paper") -> tuple[str, dict[str, Any]]:
     """``(stock env id, config)``: the scenario's highway-env config minus drivefx's own keys."""
-    from drivefx_core.scenarios import get_scenario
-
     sc = get_scenario(scenario)
     cfg = sc.env_config()
     for k in ("off_road_reward", "opponents_range"):  # drivefx-only keys (envs.DRIVEFX_CONFIG_KEYS)
@@ -318,8 +307,6 @@ def make_bench_vec_env(scenario: str = "paper", n_envs: int = 1, seed: int = 0, 
                        config: Mapping[str, Any] | None = None, stack_size: int | None = None):
     """The scenario's VecEnv (drivefx), or the stock highway-env base env with the same config."""
     if not stock:
-        from drivefx_core.scenarios import make_vec_env
-
         opts: dict[str, Any] = {}
         if config:
             opts["config"] = dict(config)
@@ -433,8 +420,6 @@ def ppo_throughput(
     """
     from stable_baselines3 import PPO
 
-    from drivefx_core.extractor import policy_kwargs
-
     dev = resolve_device(device)
     n_steps = max(2, rollout // n_envs)
     skw = policy_speed_kwargs(speed) if speed else {}
@@ -541,8 +526,6 @@ def ppo_update_fn(
 def _update_worker(args: Mapping[str, Any]) -> dict[str, Any]:
     import torch
 
-    from drivefx_core.extractor import policy_kwargs
-
     if args.get("threads"):
         torch.set_num_threads(int(args["threads"]))
     fn, _ = ppo_update_fn(tuple(args["obs_shape"]), policy_kwargs(args["extractor"], **args.get("speed", {})),
@@ -565,9 +548,101 @@ def _ppo_worker(args: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+# -- what `drivefx bench` measures ------------------------------------------------------
+
+
+def run_bench(
+    names: tuple[str, ...] = (),
+    *,
+    scenario: str = "paper",
+    device: str = "auto",
+    precision: str = "fp32",
+    channels_last: bool | str = False,
+    compile: bool = False,
+    fused_adam: bool | str = False,
+    threads: int | None = None,
+    repeats: int | None = None,
+    quick: bool = False,
+    env: bool = True,
+    ppo: bool = True,
+    memory: bool = True,
+    max_envs: int | None = None,
+    ppo_envs: int = 1,
+    ppo_rollout: int | None = None,
+    log=None,
+) -> dict[str, Any]:
+    """Everything ``drivefx bench`` measures, as a JSON-able dict (arguments checked first)."""
+    # -- validate everything before measuring anything
+    extractors = resolve_names(names)
+    scenario = get_scenario(scenario).name
+    check_speed_options(precision, channels_last, compile)
+    check_fused_adam(fused_adam)
+    for n, v in (("--repeats", repeats), ("--max-envs", max_envs), ("--ppo-envs", ppo_envs),
+                 ("--ppo-rollout", ppo_rollout), ("--threads", threads)):
+        if v is not None and v < 1:
+            raise ConfigError(f"{n}={v} must be a positive integer.")
+    check_device(device, "--device")  # one line for 'banana' or a GPU this machine lacks
+    dev = resolve_device(device)
+    if threads:
+        set_threads(threads)
+    repeats = repeats or (2 if quick else 5)
+    max_envs = max_envs or (os.cpu_count() or 1)
+    rollout = ppo_rollout or (64 if quick else 128)
+    env_steps = 40 if quick else 200
+    obs_shape = scenario_obs_shape(scenario)
+    log = log or (lambda msg: None)
+
+    result: dict[str, Any] = {
+        "scenario": scenario,
+        "obs_shape": list(obs_shape),
+        "requested_speed": {"precision": precision, "channels_last": channels_last, "compile": compile,
+                            "fused_adam": fused_adam},
+        "repeats": repeats,
+        "quick": quick,
+        "machine": machine_info(dev),
+        "extractors": [],
+        "env": [],
+        "ppo": [],
+    }
+    speeds: dict[str, dict[str, Any]] = {}
+    for name in extractors:
+        log(f"extractor {name} ...")
+        speeds[name] = resolve_speed(name, obs_shape, precision, channels_last, dev, compile=compile,
+                                     fused_adam=fused_adam)
+        result["extractors"].append(
+            bench_extractor(name, obs_shape, device=dev, repeats=repeats,
+                                  speed=speeds[name], memory=memory)
+        )
+        result["extractors"][-1]["speed_settings"] = speeds[name]
+    if env:
+        for n in range(1, max_envs + 1):
+            log(f"env {scenario} x{n} ...")
+            result["env"].append(env_throughput(scenario, n, env_steps, repeats=1 if quick else 2))
+    if ppo:
+        for name in extractors:
+            log(f"ppo {name} ...")
+            result["ppo"].append(
+                ppo_throughput(name, scenario, n_envs=ppo_envs, rollout=rollout, device=dev,
+                                     speed=speeds[name])
+            )
+    return result
+
+
+class WorkerFailed(RuntimeError):
+    """A worker process printed no result: its exit status and the last line of its stderr."""
+
+    def __init__(self, worker: str, returncode: int, detail: str) -> None:
+        super().__init__(f"{worker} failed (exit {returncode}): {detail}")
+        self.returncode = returncode
+        self.detail = detail
+
+
 def _run_worker(worker: str, args: Mapping[str, Any], env: Mapping[str, str | None] | None,
                 timeout: float) -> dict[str, Any]:
-    """Run a worker of this module in a fresh process; ``env`` values of None unset a variable."""
+    """Run a worker of this module in a fresh process; ``env`` values of None unset a variable.
+
+    Returns the last JSON line it prints; raises :class:`WorkerFailed` when there is none.
+    """
     full_env = dict(os.environ)
     for k, v in dict(env or {}).items():
         if v is None:
@@ -576,14 +651,14 @@ def _run_worker(worker: str, args: Mapping[str, Any], env: Mapping[str, str | No
             full_env[k] = v
     full_env.setdefault("SDL_VIDEODRIVER", "offscreen")
     proc = subprocess.run(
-        [sys.executable, "-m", "drivefx_core.bench", worker, json.dumps(args)],
+        [sys.executable, "-m", "drivefx_core.measure.bench", worker, json.dumps(args)],
         capture_output=True, text=True, timeout=timeout, env=full_env,
     )
     for line in reversed(proc.stdout.strip().splitlines()):
         if line.startswith("{"):
             return json.loads(line)
     err = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-    raise RuntimeError(f"{worker} failed (exit {proc.returncode}): {err}")
+    raise WorkerFailed(worker, proc.returncode, err)
 
 
 def ppo_in_subprocess(
@@ -634,7 +709,7 @@ def _main(argv: Sequence[str]) -> int:
     if len(argv) == 2 and argv[0] in WORKERS:
         print(json.dumps(WORKERS[argv[0]](json.loads(argv[1]))), flush=True)
         return 0
-    print(f"usage: python -m drivefx_core.bench {{{'|'.join(WORKERS)}}} JSON", file=sys.stderr)
+    print(f"usage: python -m drivefx_core.measure.bench {{{'|'.join(WORKERS)}}} JSON", file=sys.stderr)
     return 2
 
 

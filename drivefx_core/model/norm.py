@@ -19,8 +19,6 @@ import math
 
 from torch import nn
 
-NORM_MODES = ("freeze", "train", "group")
-
 _BN_TYPES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
 
 

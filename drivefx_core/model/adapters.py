@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from drivefx_core.errors import ObservationSpaceError
 from drivefx_core.spec import InputAdapterSpec
 
 
@@ -28,8 +29,6 @@ class InputAdapter(nn.Module):
         self.size = spec.native_size if resize and spec.native_size else None
         self.repeat = spec.channels == "repeat"
         if self.repeat and in_channels != 1:
-            from drivefx_core.errors import ObservationSpaceError
-
             raise ObservationSpaceError(
                 f"adapter 'repeat' turns 1 grey channel into RGB but the observation has "
                 f"{in_channels} channels; use stack_size=1 or an extractor with channels='native'."
