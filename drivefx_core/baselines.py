@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from drivefx_core.config import Config
-from drivefx_core.errors import ConfigError
+from drivefx_core.errors import ConfigError, first_line
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
 from drivefx_core.provenance import atomic_write_json, fingerprint, now_iso, read_json
 from drivefx_core.scenarios import make_env
@@ -186,7 +186,7 @@ def ensure_baselines(study: str | Path, log: Any = None) -> dict[str, Any]:
         try:
             runs[key] = evaluate_baseline(name, config, seed)
         except Exception as exc:  # e.g. a scenario without steering: recorded, not retried
-            first = (str(exc).strip().splitlines() or [""])[0]
+            first = first_line(exc)
             runs[key] = {"baseline": name, "seed": seed, "error": f"{type(exc).__name__}: {first}"}
         cache = {"format": BASELINES_FORMAT, "updated": now_iso(), "settings_fingerprint": fp,
                  "settings": settings, "runs": runs}

@@ -24,7 +24,8 @@ from typing import Any
 
 import yaml
 
-from drivefx_core.errors import ConfigError, did_you_mean
+from drivefx_core.errors import ConfigError, did_you_mean, first_line
+from drivefx_core.options import CONFIG_OPTIONS, DEFAULT_HEAD, OPTIONS
 
 try:
     import tomllib
@@ -58,11 +59,12 @@ class EnvConfig:
 class ExtractorConfig:
     """Options given to every extractor (``policy_kwargs(name, **these)``)."""
 
-    features_dim: int = 256
-    pretrained: bool = False
-    weights: str | None = None
-    norm: str = "freeze"
-    resize: bool = False
+    # the typed core options (drivefx_core.options); the speed options travel in ``options``
+    features_dim: int = OPTIONS["features_dim"].default
+    pretrained: bool = OPTIONS["pretrained"].default
+    weights: str | None = OPTIONS["weights"].default
+    norm: str = OPTIONS["norm"].default
+    resize: bool = OPTIONS["resize"].default
     options: dict[str, Any] = field(default_factory=dict)  # backbone options for all extractors
 
 
@@ -70,8 +72,8 @@ class ExtractorConfig:
 class PolicyConfig:
     """Policy/value heads, identical for every extractor."""
 
-    pi: list[int] = field(default_factory=lambda: [64, 64])
-    vf: list[int] = field(default_factory=lambda: [64, 64])
+    pi: list[int] = field(default_factory=lambda: list(DEFAULT_HEAD))
+    vf: list[int] = field(default_factory=lambda: list(DEFAULT_HEAD))
     #: initial log standard deviation of the Gaussian action noise (SB3's default 0.0:
     #: std 1 over the whole [-1, 1] steering range; rl-zoo3's CarRacing PPO uses -2)
     log_std_init: float = 0.0
@@ -272,7 +274,7 @@ def load_file(path: str | os.PathLike) -> dict[str, Any]:
             except tomllib.TOMLDecodeError:
                 data = yaml.safe_load(text)
     except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        first = first_line(exc) or type(exc).__name__
         mark = getattr(exc, "problem_mark", None)
         if mark is not None:  # YAML: say what and where, as TOML's message does
             first = f"{getattr(exc, 'problem', None) or first} (at line {mark.line + 1}, column {mark.column + 1})"
@@ -591,7 +593,7 @@ class Config:
         """Keyword arguments for ``policy_kwargs(name, **these)`` (net_arch included)."""
         e = self.extractor
         kw: dict[str, Any] = {"features_dim": e.features_dim}
-        if e.norm != "freeze":
+        if e.norm != OPTIONS["norm"].default:
             kw["norm"] = e.norm
         if e.resize:
             kw["resize"] = True
@@ -613,7 +615,7 @@ class Config:
         return {"pi": list(self.policy.pi), "vf": list(self.policy.vf)}
 
 
-_EXTRACTOR_CORE = ("features_dim", "pretrained", "weights", "norm", "resize")
+_EXTRACTOR_CORE = CONFIG_OPTIONS
 
 
 def _extractor_options(prefix: str, raw: dict[str, Any]) -> dict[str, Any]:

@@ -76,6 +76,17 @@ def disk_full_message(exc: OSError, where: str) -> str:
     )
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (``""`` when it has none): for one-line errors."""
+    return (str(exc).strip().splitlines() or [""])[0]
+
+
+def error_line(exc: BaseException) -> str:
+    """``TypeName: first line`` of an exception, or only the type's name when it has no message."""
+    first = first_line(exc)
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+
+
 def did_you_mean(name: str, choices: Iterable[str], n: int = 3) -> str:
     """Return ``" Did you mean: a, b?"`` for close matches of ``name``, or ``""``."""
     matches = difflib.get_close_matches(name, list(choices), n=n, cutoff=0.5)

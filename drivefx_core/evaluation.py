@@ -18,6 +18,7 @@ from typing import Any
 
 from drivefx_core.config import EVAL_SEED_FLOOR
 from drivefx_core.errors import ConfigError
+from drivefx_core.numbers import not_positive_int
 from drivefx_core.scenarios import get_scenario, make_env
 
 TERMINAL_REASONS = ("crash", "off_road", "time_limit", "arrived")
@@ -160,6 +161,15 @@ def run_episode(model: Any, env: Any, seed: int, policy_frequency: float, determ
     )
 
 
+def observation_space(config: Any) -> Any:
+    """The observation space of a :class:`~drivefx_core.config.Config`'s scenario and env settings."""
+    env = make_env(config.env.scenario, **env_options(config.env.stack_size, config.env.config))
+    try:
+        return env.observation_space
+    finally:
+        env.close()
+
+
 def env_options(stack_size: int | None = None, config: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """``make_env``/``make_vec_env`` keyword options from the ``env`` config section."""
     out: dict[str, Any] = {}
@@ -193,7 +203,7 @@ def evaluate(
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
     if seeds is None:
         if int(episodes) < 1:
-            raise ConfigError(f"episodes must be a positive integer, got {episodes!r}.")
+            raise not_positive_int("episodes", episodes)
         seeds = eval_seeds(int(episodes))
     seeds = [int(s) for s in seeds]
     if not seeds:

@@ -45,27 +45,16 @@ DEFAULT_NET_ARCH: dict[str, list[int]] = {"pi": list(DEFAULT_HEAD), "vf": list(D
 
 
 class DrivefxExtractor(ConcreteExtractor):
-    """Adapter -> registered backbone -> projection to ``features_dim``.
+    """Adapter -> registered backbone -> projection to ``features_dim``: the class SB3 builds.
 
-    :param observation_space: a uint8 channel-first image Box (C, H, W), C <= 16, H, W >= 64.
-    :param extractor: a registered extractor name (``drivefx list-extractors``).
-    :param features_dim: size of the features handed to the policy and value heads.
-    :param pretrained: load the spec's pretrained weights (never downloaded; see ``weights``).
-    :param weights: explicit local weights file (safetensors or torch state dict); implies pretrained.
-    :param norm: BatchNorm handling, ``freeze`` | ``train`` | ``group`` (see :mod:`drivefx_core.model.norm`).
-    :param resize: resize frames to the backbone's native size first.
-    :param precision: ``fp32`` (default) | ``bf16`` (autocast in the extractor, fp32 output) |
-        ``auto`` (measured per backbone and machine, :func:`drivefx_core.speed.resolve_speed`).
-    :param channels_last: ``False`` (default) | ``True`` (NHWC weights and input) | ``auto``.
-    :param compile: run the forward through ``torch.compile`` (default ``False``).
-    :param options: the backbone's own options (``drivefx describe NAME`` lists them).
-
-    Pretrained parameters survive PPO's ``ortho_init``: SB3's re-initialisation
-    is applied to the projection only, never to a pretrained backbone.
-
-    The speed options are resolved at the first forward (``auto`` needs the
-    device the input is on) and then readable as :attr:`speed_settings`. The
-    output is float32 whatever the precision, so SB3's heads run in fp32.
+    The parameters are :class:`~drivefx_core.model.extractor.ConcreteExtractor`'s
+    (``extractor``, ``features_dim``, ``pretrained``, ``weights``, ``norm``, ``resize``,
+    ``precision``, ``channels_last``, ``compile`` and the backbone's own options).
+    Here ``precision`` and ``channels_last`` may also be ``auto``: measured per backbone
+    and machine (:func:`drivefx_core.speed.resolve_speed`) at the first forward, since
+    ``auto`` needs the device the input is on; the result is readable as
+    :attr:`speed_settings`. The output is float32 whatever the precision, so SB3's
+    heads run in fp32.
     """
 
     @property

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivefx_core.evaluation import Evaluation
 from drivefx_core.provenance import now_iso, read_json
 
 DAMAGED_DIR = "damaged"
@@ -95,8 +96,6 @@ def model_timesteps(path: Path) -> int | None:
 
 def evaluation_problem(record: Any) -> str | None:
     """Why a parsed ``evaluation.json`` cannot be used, or ``None``."""
-    from drivefx_core.evaluation import Evaluation
-
     if not isinstance(record, dict):
         return "not an evaluation record"
     try:

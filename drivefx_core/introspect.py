@@ -31,11 +31,3 @@ def flops_per_observation(module: nn.Module, obs_shape: tuple[int, ...]) -> int:
         return int(counter.get_total_flops())
     finally:
         module.train(was_training)
-
-
-def human(n: float) -> str:
-    """1234567 -> '1.23M'."""
-    for unit, scale in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
-        if abs(n) >= scale:
-            return f"{n / scale:.2f}{unit}"
-    return str(int(n))

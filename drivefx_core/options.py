@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivefx_core.errors import ConfigError
+from drivefx_core.numbers import check_positive_int
 
 #: The paper's observation: one 150x150 grey frame, channel-first.
 PAPER_OBS_SHAPE: tuple[int, int, int] = (1, 150, 150)
@@ -28,15 +29,6 @@ NORM_MODES: tuple[str, ...] = ("freeze", "train", "group")
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "auto")
 CHANNELS_LAST_VALUES: tuple[Any, ...] = (False, True, "auto")
 FUSED_ADAM_VALUES: tuple[Any, ...] = (False, True, "auto")
-
-
-def check_positive_int(value: Any, what: str, *, none: bool = False) -> Any:
-    """``value`` if it is an integer >= 1 (or None with ``none``); else a one-line ``ConfigError``."""
-    if value is None and none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ConfigError(f"{what} must be a positive integer, got {value!r}.")
-    return value
 
 
 def _features_dim(value: Any) -> None:
@@ -179,7 +171,6 @@ __all__ = [
     "CoreOption",
     "check_fused_adam",
     "check_option",
-    "check_positive_int",
     "check_speed_options",
     "default",
 ]

@@ -7,9 +7,11 @@ RayExecutor worker writes exactly what the local executor writes.
 from __future__ import annotations
 
 import contextlib
+import csv
 import datetime as _dt
 import hashlib
 import importlib.metadata as md
+import io
 import json
 import os
 import platform
@@ -19,8 +21,9 @@ import sys
 import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
+from drivefx_core.errors import ConfigError
 from drivefx_core.registry import get_registry
 from drivefx_core.version import __version__
 
@@ -127,6 +130,17 @@ def diff_keys(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def refuse_other_settings(subject: str, old: Mapping[str, Any], new: Mapping[str, Any], fix: str) -> NoReturn:
+    """Raise the one-line ``ConfigError`` for a folder made with other settings.
+
+    ``subject`` names the folder (``"study 'x' was run"``); the message lists the first
+    three differing keys (:func:`diff_keys`) and ends with ``fix``.
+    """
+    diffs = diff_keys(old, new)
+    what = "; ".join(diffs[:3]) + (f"; +{len(diffs) - 3} more" if len(diffs) > 3 else "")
+    raise ConfigError(f"{subject} with other settings ({what or 'fingerprint differs'}); {fix}")
+
+
 # -- atomic files ----------------------------------------------------------
 
 
@@ -196,6 +210,22 @@ def read_json(path: str | os.PathLike) -> Any | None:
             return json.load(fh)
     except (OSError, ValueError):
         return None
+
+
+def read_csv(path: str | os.PathLike, *, complete_rows: bool = True) -> tuple[list[str], list[dict[str, str]]]:
+    """``(fieldnames, rows)`` of a CSV log; ``([], [])`` when it is missing or unreadable.
+
+    Rows with more cells than the header are dropped, and with ``complete_rows``
+    also rows with fewer (a line cut short by a crash); NUL bytes are ignored.
+    """
+    try:
+        text = Path(path).read_text(encoding="utf-8", errors="replace")
+        reader = csv.DictReader(io.StringIO(text.replace("\0", "")))
+        rows = [r for r in reader if None not in r
+                and (not complete_rows or all(v is not None for v in r.values()))]
+        return list(reader.fieldnames or []), rows
+    except (OSError, csv.Error):  # a damaged log: nothing readable in it
+        return [], []
 
 
 def pid_alive(pid: int) -> bool:

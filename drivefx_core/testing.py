@@ -31,10 +31,11 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.envs import FakeImageEnv
 
 from drivefx_core.extractor import DrivefxExtractor, loading_saved_model, policy_kwargs
+from drivefx_core.options import PAPER_OBS_SHAPE
 from drivefx_core.registry import get_registry
 from drivefx_core.spec import ExtractorSpec
 
-CONTRACT_SHAPES: tuple[tuple[int, int, int], ...] = ((1, 150, 150), (4, 150, 150))
+CONTRACT_SHAPES: tuple[tuple[int, int, int], ...] = (PAPER_OBS_SHAPE, (4, *PAPER_OBS_SHAPE[1:]))
 PPO_CHECK = "ppo learn + save/load"
 
 
@@ -110,7 +111,8 @@ def _check_forward(name: str, shape, features_dim: int, kwargs: dict[str, Any]) 
 
 
 def _check_ppo(name: str, features_dim: int, kwargs: dict[str, Any], workdir: Path) -> None:
-    env = FakeImageEnv(action_dim=1, screen_height=150, screen_width=150, n_channels=1,
+    channels, height, width = PAPER_OBS_SHAPE
+    env = FakeImageEnv(action_dim=1, screen_height=height, screen_width=width, n_channels=channels,
                        discrete=False, channel_first=True)
     model = PPO(
         "CnnPolicy", env, n_steps=32, batch_size=16, n_epochs=1, seed=0, device="cpu",

@@ -37,6 +37,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
 from drivefx_core.baselines import UNTRAINED_FILE, evaluate_untrained  # noqa: F401  (a trial file)
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, check_device, fingerprint_settings
 from drivefx_core.errors import (
@@ -45,6 +47,7 @@ from drivefx_core.errors import (
     DrivefxError,
     disk_full_cause,
     disk_full_message,
+    error_line,
 )
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
 from drivefx_core.extractor import DrivefxExtractor, loading_saved_model, policy_kwargs
@@ -57,11 +60,12 @@ from drivefx_core.provenance import (
     atomic_save_model,
     atomic_write_json,
     atomic_write_text,
-    diff_keys,
     fingerprint,
     format_command,
     now_iso,
+    read_csv,
     read_json,
+    refuse_other_settings,
     versions,
 )
 from drivefx_core.scenarios import make_env, make_vec_env
@@ -197,6 +201,19 @@ def is_done(folder: str | os.PathLike) -> bool:
     return check_trial(folder).done
 
 
+def finished_result(spec: TrialSpec) -> TrialResult | None:
+    """The recorded result of a trial that is already done (``skipped``), else ``None``.
+
+    What :func:`run_trial` returns for a finished trial, without starting anything:
+    executors ask before they start a process or a Ray task for a trial.
+    """
+    if not is_done(spec.out):
+        return None
+    res = read_result(spec.out, spec.label, spec.extractor, spec.seed)
+    res.skipped = True
+    return res
+
+
 def read_result(folder: str | os.PathLike, label: str = "", extractor: str = "", seed: int = -1) -> TrialResult:
     """The result recorded in a trial folder (``state`` ``missing`` if it has none,
     ``damaged`` if it finished once and a file of it is damaged now)."""
@@ -268,11 +285,9 @@ def check_trial_folder(spec: TrialSpec) -> None:
             "from a backup, or move the folder aside to train this trial again."
         )
     if old.get("fingerprint") != spec.fingerprint:
-        diffs = diff_keys(old.get("settings", {}), spec.settings())
-        what = "; ".join(diffs[:3]) + (f"; +{len(diffs) - 3} more" if len(diffs) > 3 else "")
-        raise ConfigError(
-            f"{str(out)!r} already holds a trial with other settings ({what or 'fingerprint differs'}); "
-            "rerun with the same settings to resume it, or use another --out folder."
+        refuse_other_settings(
+            f"{str(out)!r} already holds a trial", old.get("settings", {}), spec.settings(),
+            "rerun with the same settings to resume it, or use another --out folder.",
         )
 
 
@@ -287,16 +302,6 @@ def checkpoints(folder: str | os.PathLike) -> list[tuple[int, Path]]:
         if m:
             out.append((int(m.group(1)), p))
     return sorted(out, reverse=True)
-
-
-def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
-    try:
-        text = path.read_text(encoding="utf-8", errors="replace")
-        reader = csv.DictReader(io.StringIO(text.replace("\0", "")))
-        rows = [r for r in reader if None not in r and all(v is not None for v in r.values())]
-        return list(reader.fieldnames or []), rows
-    except (OSError, csv.Error):  # a damaged log: nothing readable in it
-        return [], []
 
 
 def _write_csv(path: Path, fields: Sequence[str], rows: Sequence[Mapping[str, Any]]) -> None:
@@ -325,103 +330,99 @@ def _step_of(row: Mapping[str, str], key: str) -> float:
 # -- callbacks ---------------------------------------------------------------
 
 
-def _callbacks():
-    """Callback classes (defined lazily so importing this module stays light)."""
-    from stable_baselines3.common.callbacks import BaseCallback
+class Clock:
+    """Training time of this attempt, periodic evaluation excluded."""
 
-    class Clock:
-        """Training time of this attempt, periodic evaluation excluded."""
+    def __init__(self, before: float) -> None:
+        self.before = before  # train seconds of earlier attempts (up to the resumed checkpoint)
+        self.start = time.perf_counter()
+        self.eval_seconds = 0.0
 
-        def __init__(self, before: float) -> None:
-            self.before = before  # train seconds of earlier attempts (up to the resumed checkpoint)
-            self.start = time.perf_counter()
-            self.eval_seconds = 0.0
+    def train_seconds(self) -> float:
+        return self.before + time.perf_counter() - self.start - self.eval_seconds
 
-        def train_seconds(self) -> float:
-            return self.before + time.perf_counter() - self.start - self.eval_seconds
 
-    class AtomicCheckpoint(BaseCallback):
-        """Save ``checkpoints/step_<N>.zip`` after an update, every ``freq`` env steps.
+class AtomicCheckpoint(BaseCallback):
+    """Save ``checkpoints/step_<N>.zip`` after an update, every ``freq`` env steps.
 
-        Saved at the start of a rollout (right after the previous update), so a
-        checkpoint never holds half a rollout. Written to a temporary file then
-        ``os.replace``d; only the ``keep`` newest are kept.
-        """
+    Saved at the start of a rollout (right after the previous update), so a
+    checkpoint never holds half a rollout. Written to a temporary file then
+    ``os.replace``d; only the ``keep`` newest are kept.
+    """
 
-        def __init__(self, trial: _TrialRun, freq: int, keep: int, clock: Clock) -> None:
-            super().__init__()
-            self.trial, self.freq, self.keep, self.clock = trial, freq, keep, clock
+    def __init__(self, trial: _TrialRun, freq: int, keep: int, clock: Clock) -> None:
+        super().__init__()
+        self.trial, self.freq, self.keep, self.clock = trial, freq, keep, clock
 
-        def _on_training_start(self) -> None:
+    def _on_training_start(self) -> None:
+        self.last = self.num_timesteps
+        self.consistent: tuple[int, float] | None = (self.num_timesteps, self.clock.train_seconds())
+
+    def _on_rollout_start(self) -> None:
+        # the weights now match num_timesteps exactly (an update just ended): an
+        # interrupted rollout can still be checkpointed at this step (see interrupt_checkpoint)
+        self.consistent = (self.num_timesteps, self.clock.train_seconds())
+        if self.freq and self.num_timesteps - self.last >= self.freq:
             self.last = self.num_timesteps
-            self.consistent: tuple[int, float] | None = (self.num_timesteps, self.clock.train_seconds())
+            self.trial.save_checkpoint(self.model, self.clock.train_seconds(), self.keep)
 
-        def _on_rollout_start(self) -> None:
-            # the weights now match num_timesteps exactly (an update just ended): an
-            # interrupted rollout can still be checkpointed at this step (see interrupt_checkpoint)
-            self.consistent = (self.num_timesteps, self.clock.train_seconds())
-            if self.freq and self.num_timesteps - self.last >= self.freq:
-                self.last = self.num_timesteps
-                self.trial.save_checkpoint(self.model, self.clock.train_seconds(), self.keep)
+    def _on_rollout_end(self) -> None:
+        self.consistent = None  # the update that follows changes the weights step by step
 
-        def _on_rollout_end(self) -> None:
-            self.consistent = None  # the update that follows changes the weights step by step
+    def _on_step(self) -> bool:
+        return True
 
-        def _on_step(self) -> bool:
-            return True
+    def interrupt_checkpoint(self) -> int | None:
+        """On a stop signal: save the weights of the last finished update; its step or None.
 
-        def interrupt_checkpoint(self) -> int | None:
-            """On a stop signal: save the weights of the last finished update; its step or None.
+        The interrupted rollout's steps are dropped (a rerun collects them again), so
+        the checkpoint equals one written at that step. Nothing is saved during an
+        update (the weights are half updated) or when the step is saved already.
+        """
+        if self.consistent is None:
+            return None
+        steps, seconds = self.consistent
+        if steps <= 0 or any(n == steps for n, _ in checkpoints(self.trial.out)):
+            return steps if steps > 0 else None
+        now = self.model.num_timesteps
+        self.model.num_timesteps = steps
+        try:
+            self.trial.save_checkpoint(self.model, seconds, self.keep)
+        finally:
+            self.model.num_timesteps = now
+        return steps
 
-            The interrupted rollout's steps are dropped (a rerun collects them again), so
-            the checkpoint equals one written at that step. Nothing is saved during an
-            update (the weights are half updated) or when the step is saved already.
-            """
-            if self.consistent is None:
-                return None
-            steps, seconds = self.consistent
-            if steps <= 0 or any(n == steps for n, _ in checkpoints(self.trial.out)):
-                return steps if steps > 0 else None
-            now = self.model.num_timesteps
-            self.model.num_timesteps = steps
-            try:
-                self.trial.save_checkpoint(self.model, seconds, self.keep)
-            finally:
-                self.model.num_timesteps = now
-            return steps
 
-    class PeriodicEval(BaseCallback):
-        """Evaluate on the fixed eval seeds every ``freq`` env steps; rows go to eval_curve.csv."""
+class PeriodicEval(BaseCallback):
+    """Evaluate on the fixed eval seeds every ``freq`` env steps; rows go to eval_curve.csv."""
 
-        def __init__(self, trial: _TrialRun, env: Any, freq: int, seeds: list[int], deterministic: bool, clock: Clock) -> None:
-            super().__init__()
-            self.trial, self.env, self.freq, self.seeds = trial, env, freq, seeds
-            self.deterministic, self.clock = deterministic, clock
+    def __init__(self, trial: _TrialRun, env: Any, freq: int, seeds: list[int], deterministic: bool, clock: Clock) -> None:
+        super().__init__()
+        self.trial, self.env, self.freq, self.seeds = trial, env, freq, seeds
+        self.deterministic, self.clock = deterministic, clock
 
-        def _on_training_start(self) -> None:
-            # count from the last evaluation on record, not from the resume step: a run
-            # stopped between a checkpoint and the evaluation at the same step does that
-            # evaluation when it resumes, as an uninterrupted run would have
-            done = [_step_of(r, "timesteps") for r in self.trial.curve if r.get("kind") == "periodic"]
-            done = [int(x) for x in done if x == x and x <= self.num_timesteps]
-            self.last = max(done, default=0)
+    def _on_training_start(self) -> None:
+        # count from the last evaluation on record, not from the resume step: a run
+        # stopped between a checkpoint and the evaluation at the same step does that
+        # evaluation when it resumes, as an uninterrupted run would have
+        done = [_step_of(r, "timesteps") for r in self.trial.curve if r.get("kind") == "periodic"]
+        done = [int(x) for x in done if x == x and x <= self.num_timesteps]
+        self.last = max(done, default=0)
 
-        def _on_rollout_start(self) -> None:
-            if self.freq and self.num_timesteps - self.last >= self.freq:
-                self.last = self.num_timesteps
-                t0 = time.perf_counter()
-                ev = evaluate(self.model, self.trial.scenario, seeds=self.seeds, env=self.env,
-                              deterministic=self.deterministic)
-                self.trial.add_curve_row(self.num_timesteps, ev, "periodic")
-                self.logger.record("eval/mean_return", ev.mean_return)
-                self.logger.record("eval/mean_survival_s", ev.mean_survival_s)
-                self.logger.record("eval/crash_rate", ev.crash_rate)
-                self.clock.eval_seconds += time.perf_counter() - t0
+    def _on_rollout_start(self) -> None:
+        if self.freq and self.num_timesteps - self.last >= self.freq:
+            self.last = self.num_timesteps
+            t0 = time.perf_counter()
+            ev = evaluate(self.model, self.trial.scenario, seeds=self.seeds, env=self.env,
+                          deterministic=self.deterministic)
+            self.trial.add_curve_row(self.num_timesteps, ev, "periodic")
+            self.logger.record("eval/mean_return", ev.mean_return)
+            self.logger.record("eval/mean_survival_s", ev.mean_survival_s)
+            self.logger.record("eval/crash_rate", ev.crash_rate)
+            self.clock.eval_seconds += time.perf_counter() - t0
 
-        def _on_step(self) -> bool:
-            return True
-
-    return Clock, AtomicCheckpoint, PeriodicEval
+    def _on_step(self) -> bool:
+        return True
 
 
 # -- the run -----------------------------------------------------------------
@@ -442,8 +443,13 @@ class _TrialRun:
         self.scenario = self.cfg.env.scenario
         self.status: dict[str, Any] = read_json(self.out / STATUS_FILE) or {}
         self.curve: list[dict[str, Any]] = []
-        self.clock = None
-        self.checkpointer = None  # the AtomicCheckpoint callback while training
+        self.clock: Clock | None = None
+        self.checkpointer: AtomicCheckpoint | None = None  # the checkpoint callback while training
+        # what run() opens and close() closes
+        self.vec_env: Any = None
+        self.eval_env: Any = None
+        self.progress: RichProgressCallback | None = None
+        self.logger: Any = None
 
     # -- files
     def write_status(self, **changes: Any) -> None:
@@ -542,7 +548,7 @@ class _TrialRun:
     # -- logs on resume
     def prepare_logs(self, resumed_from: int | None) -> None:
         progress, before = self.out / PROGRESS_FILE, self.out / PROGRESS_BEFORE_FILE
-        curve_fields, curve = _read_csv(self.out / EVAL_CURVE_FILE)
+        curve_fields, curve = read_csv(self.out / EVAL_CURVE_FILE)
         if resumed_from is None:
             for p in [progress, before, self.out / EVAL_CURVE_FILE, *self.out.glob("events.out.tfevents.*")]:
                 with contextlib.suppress(OSError):
@@ -550,8 +556,8 @@ class _TrialRun:
             self.curve = []
             return
         # keep what was logged up to the checkpoint; the steps after it are trained again
-        f1, r1 = _read_csv(before)
-        f2, r2 = _read_csv(progress)
+        f1, r1 = read_csv(before)
+        f2, r2 = read_csv(progress)
         rows = [r for r in r1 + r2 if _step_of(r, "time/total_timesteps") <= resumed_from]
         fields = _union(f1, f2)
         if fields:
@@ -566,8 +572,8 @@ class _TrialRun:
         progress, before = self.out / PROGRESS_FILE, self.out / PROGRESS_BEFORE_FILE
         if not before.exists():
             return
-        f1, r1 = _read_csv(before)
-        f2, r2 = _read_csv(progress)
+        f1, r1 = read_csv(before)
+        f2, r2 = read_csv(progress)
         _write_csv(progress, _union(f1, f2), r1 + r2)
         before.unlink()
 
@@ -601,10 +607,21 @@ class _TrialRun:
         return model, None, 0.0
 
     def run(self) -> TrialResult:
-        from stable_baselines3 import PPO
-        from stable_baselines3.common.callbacks import CallbackList
-        from stable_baselines3.common.logger import configure
+        """The life of an attempt: start, train (or reload the trained model), evaluate, record."""
+        self.start()
+        t_start = time.perf_counter()
+        try:
+            self.eval_env = make_env(self.scenario, **env_options(self.cfg.env.stack_size, self.cfg.env.config))
+            model, train_seconds = self.reload_trained() if self.status["trained"] else self.train()
+            return self.evaluate_final(model, train_seconds, t_start)
+        except BaseException as exc:
+            return self.record_failure(exc)
+        finally:
+            self.close()
 
+    # -- the steps of run()
+    def start(self) -> None:
+        """Check the device, write the static files and a fresh ``running`` status."""
         spec, cfg = self.spec, self.cfg
         check_device(cfg.ppo.device)  # on the machine that trains: no silent CPU fallback
         self.out.mkdir(parents=True, exist_ok=True)
@@ -637,136 +654,155 @@ class _TrialRun:
             import torch
 
             torch.set_num_threads(cfg.train.torch_threads)
+
+    def reload_trained(self) -> tuple[Any, float]:
+        """Killed while evaluating, or evaluation.json damaged: the final model is there."""
+        from stable_baselines3 import PPO
+
+        if self.note is None:
+            self.note = "re-evaluated from model.zip (training had finished before the stop)"
+        with loading_saved_model():
+            model = PPO.load(self.out / MODEL_FILE, device=self.cfg.ppo.device)
+        self.curve = read_csv(self.out / EVAL_CURVE_FILE)[1]
+        self.curve = [r for r in self.curve if r.get("kind") in CURVE_KEPT]
+        return model, float(self.status.get("train_seconds") or 0.0)
+
+    def train(self) -> tuple[Any, float]:
+        """Build or resume the model, train it to ``train.steps``, save ``model.zip``."""
+        from stable_baselines3.common.logger import configure
+
+        spec, cfg = self.spec, self.cfg
         opts = env_options(cfg.env.stack_size, cfg.env.config)
-        vec_env = eval_env = model = progress = logger = None
-        t_start = time.perf_counter()
-        try:
-            eval_env = make_env(self.scenario, **opts)
-            if self.status["trained"]:
-                # killed while evaluating, or evaluation.json damaged: the final model is there
-                if self.note is None:
-                    self.note = "re-evaluated from model.zip (training had finished before the stop)"
-                with loading_saved_model():
-                    model = PPO.load(self.out / MODEL_FILE, device=cfg.ppo.device)
-                self.curve = _read_csv(self.out / EVAL_CURVE_FILE)[1]
-                self.curve = [r for r in self.curve if r.get("kind") in CURVE_KEPT]
-                train_seconds = float(self.status.get("train_seconds") or 0.0)
-            else:
-                vec_env = make_vec_env(self.scenario, cfg.train.n_envs, seed=train_env_seed(spec.seed), **opts)
-                model, resumed_from, before = self.build_or_load(vec_env)
-                if self.note is not None and self.note.startswith("retrain"):
-                    self.note += (f" from checkpoint step {resumed_from:,}" if resumed_from
-                                  else " from scratch (no readable checkpoint)")
-                self.prepare_logs(resumed_from)
-                if resumed_from is None:  # the step-0 network: the untrained baseline of this seed
-                    self.evaluate_untrained(model, eval_env)
-                Clock, AtomicCheckpoint, PeriodicEval = _callbacks()
-                self.clock = clock = Clock(before)
-                # what the speed options resolved to ("auto" is measured here, once):
-                # they change numerics, so every attempt records them
-                fused = bool(model.policy.optimizer.defaults.get("fused"))  # what SB3 built
-                extractor = model.policy.features_extractor
-                speed = dict(extractor.resolve_speed(fused_adam=fused))
-                if implementation := extractor.runtime_info():
-                    speed["implementation"] = implementation
-                speed["optimizer"] = {"requested": spec.extractor_kwargs.get("fused_adam", False),
-                                      "fused_adam": fused}
-                if spec.speed_decision:  # "auto", decided once for the arm when it was planned
-                    speed["planned"] = dict(spec.speed_decision)
-                self.write_status(phase="training", resumed_from=resumed_from,
-                                  timesteps=int(model.num_timesteps), speed=speed)
-                logger = configure(str(self.out), ["csv", "tensorboard"])
-                model.set_logger(logger)
-                progress = RichProgressCallback(
-                    cfg.train.steps, spec.description or f"{spec.label or spec.extractor} seed {spec.seed}",
-                    enabled=spec.progress and cfg.train.progress and progress_enabled(),
-                )
-                self.checkpointer = AtomicCheckpoint(self, cfg.train.checkpoint_freq,
-                                                     cfg.train.keep_checkpoints, clock)
-                callbacks = CallbackList([
-                    self.checkpointer,
-                    PeriodicEval(self, eval_env, cfg.eval.freq,
-                                 eval_seeds(cfg.eval.periodic_episodes, cfg.eval.first_seed),
-                                 cfg.eval.deterministic, clock),
-                    progress,
-                ])
-                remaining = cfg.train.steps - int(model.num_timesteps)
-                if remaining > 0:
-                    model.learn(total_timesteps=remaining, callback=callbacks,
-                                reset_num_timesteps=resumed_from is None)
-                train_seconds = clock.train_seconds()
-                logger.close()
-                logger = None
-                self.merge_logs()
-                atomic_save_model(model, self.out / MODEL_FILE)
-                self.write_status(trained=True, timesteps=int(model.num_timesteps),
-                                  train_seconds=round(train_seconds, 3),
-                                  periodic_eval_seconds=round(clock.eval_seconds, 3))
-            # final evaluation on the fixed evaluation seeds
-            self.write_status(phase="evaluating")
-            t0 = time.perf_counter()
-            ev = evaluate(model, self.scenario, seeds=eval_seeds(cfg.eval.episodes, cfg.eval.first_seed),
-                          env=eval_env, deterministic=cfg.eval.deterministic)
-            eval_seconds = time.perf_counter() - t0
-            self.add_curve_row(int(model.num_timesteps), ev, "final", train_seconds)
-            model_sha = sha256_file(self.out / MODEL_FILE)
-            # the fingerprint and the model's checksum here too: status.json can be rebuilt
-            # from this record if it is lost (drivefx_core.integrity)
-            record = {**ev.to_dict(), "label": spec.label or spec.extractor, "extractor": spec.extractor,
-                      "seed": spec.seed, "train_seconds": round(train_seconds, 3),
-                      "eval_seconds": round(eval_seconds, 3), "fingerprint": spec.fingerprint,
-                      "model_sha256": model_sha}
-            atomic_write_json(self.out / EVALUATION_FILE, record)
-            self.write_status(state="done", phase="done", finished=now_iso(),
-                              eval_seconds=round(eval_seconds, 3), note=self.note,
-                              checksums={MODEL_FILE: model_sha,
-                                         EVALUATION_FILE: sha256_file(self.out / EVALUATION_FILE)},
-                              wall_seconds_last_attempt=round(time.perf_counter() - t_start, 3))
+        self.vec_env = make_vec_env(self.scenario, cfg.train.n_envs, seed=train_env_seed(spec.seed), **opts)
+        model, resumed_from, before = self.build_or_load(self.vec_env)
+        if self.note is not None and self.note.startswith("retrain"):
+            self.note += (f" from checkpoint step {resumed_from:,}" if resumed_from
+                          else " from scratch (no readable checkpoint)")
+        self.prepare_logs(resumed_from)
+        if resumed_from is None:  # the step-0 network: the untrained baseline of this seed
+            self.evaluate_untrained(model, self.eval_env)
+        self.clock = clock = Clock(before)
+        self.write_status(phase="training", resumed_from=resumed_from,
+                          timesteps=int(model.num_timesteps), speed=self.speed_record(model))
+        self.logger = configure(str(self.out), ["csv", "tensorboard"])
+        model.set_logger(self.logger)
+        callbacks = self.callbacks()
+        remaining = cfg.train.steps - int(model.num_timesteps)
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=callbacks,
+                        reset_num_timesteps=resumed_from is None)
+        train_seconds = clock.train_seconds()
+        self.logger.close()
+        self.logger = None
+        self.merge_logs()
+        atomic_save_model(model, self.out / MODEL_FILE)
+        self.write_status(trained=True, timesteps=int(model.num_timesteps),
+                          train_seconds=round(train_seconds, 3),
+                          periodic_eval_seconds=round(clock.eval_seconds, 3))
+        return model, train_seconds
+
+    def speed_record(self, model: Any) -> dict[str, Any]:
+        """What the speed options resolved to: they change numerics, so every attempt records them."""
+        fused = bool(model.policy.optimizer.defaults.get("fused"))  # what SB3 built
+        extractor = model.policy.features_extractor
+        speed = dict(extractor.resolve_speed(fused_adam=fused))
+        if implementation := extractor.runtime_info():
+            speed["implementation"] = implementation
+        speed["optimizer"] = {"requested": self.spec.extractor_kwargs.get("fused_adam", False),
+                              "fused_adam": fused}
+        if self.spec.speed_decision:  # "auto", decided once for the arm when it was planned
+            speed["planned"] = dict(self.spec.speed_decision)
+        return speed
+
+    def callbacks(self) -> CallbackList:
+        """Checkpoints, periodic evaluation and the progress bar of ``learn``."""
+        spec, cfg = self.spec, self.cfg
+        self.progress = RichProgressCallback(
+            cfg.train.steps, spec.description or f"{spec.label or spec.extractor} seed {spec.seed}",
+            enabled=spec.progress and cfg.train.progress and progress_enabled(),
+        )
+        self.checkpointer = AtomicCheckpoint(self, cfg.train.checkpoint_freq,
+                                             cfg.train.keep_checkpoints, self.clock)
+        return CallbackList([
+            self.checkpointer,
+            PeriodicEval(self, self.eval_env, cfg.eval.freq,
+                         eval_seeds(cfg.eval.periodic_episodes, cfg.eval.first_seed),
+                         cfg.eval.deterministic, self.clock),
+            self.progress,
+        ])
+
+    def evaluate_final(self, model: Any, train_seconds: float, t_start: float) -> TrialResult:
+        """The final evaluation on the fixed evaluation seeds: evaluation.json, status ``done``."""
+        spec, cfg = self.spec, self.cfg
+        self.write_status(phase="evaluating")
+        t0 = time.perf_counter()
+        ev = evaluate(model, self.scenario, seeds=eval_seeds(cfg.eval.episodes, cfg.eval.first_seed),
+                      env=self.eval_env, deterministic=cfg.eval.deterministic)
+        eval_seconds = time.perf_counter() - t0
+        self.add_curve_row(int(model.num_timesteps), ev, "final", train_seconds)
+        model_sha = sha256_file(self.out / MODEL_FILE)
+        # the fingerprint and the model's checksum here too: status.json can be rebuilt
+        # from this record if it is lost (drivefx_core.integrity)
+        record = {**ev.to_dict(), "label": spec.label or spec.extractor, "extractor": spec.extractor,
+                  "seed": spec.seed, "train_seconds": round(train_seconds, 3),
+                  "eval_seconds": round(eval_seconds, 3), "fingerprint": spec.fingerprint,
+                  "model_sha256": model_sha}
+        atomic_write_json(self.out / EVALUATION_FILE, record)
+        self.write_status(state="done", phase="done", finished=now_iso(),
+                          eval_seconds=round(eval_seconds, 3), note=self.note,
+                          checksums={MODEL_FILE: model_sha,
+                                     EVALUATION_FILE: sha256_file(self.out / EVALUATION_FILE)},
+                          wall_seconds_last_attempt=round(time.perf_counter() - t_start, 3))
+        return TrialResult(
+            label=spec.label or spec.extractor, extractor=spec.extractor, seed=spec.seed,
+            out=str(self.out), state="done", resumed_from=self.status.get("resumed_from"),
+            timesteps=int(model.num_timesteps), train_seconds=round(train_seconds, 3),
+            evaluation=ev.aggregates(), note=self.note,
+        )
+
+    def record_failure(self, exc: BaseException) -> TrialResult:
+        """An error: status ``failed`` and error.txt, returned; a stop: ``interrupted``, raised."""
+        spec = self.spec
+        if isinstance(exc, Exception) and received_signal() is None:
+            msg = error_line(exc)
+            full = disk_full_cause(exc)
+            if full is not None:
+                msg = disk_full_message(full, f"trial {self.out}")
+            # a full disk may refuse these too: the atomic writes leave the old files
+            # whole, and the failed temporary files are gone, so usually they fit
+            with contextlib.suppress(OSError):
+                atomic_write_text(self.out / ERROR_FILE, traceback.format_exc())
+            try:
+                self.write_status(state="failed", error=msg, finished=now_iso())
+            except OSError:
+                if full is None:
+                    raise
+            if full is not None:  # every other trial would fail the same way: stop here
+                raise DiskFullError(full.errno, msg) from None
             return TrialResult(
                 label=spec.label or spec.extractor, extractor=spec.extractor, seed=spec.seed,
-                out=str(self.out), state="done", resumed_from=self.status.get("resumed_from"),
-                timesteps=int(model.num_timesteps), train_seconds=round(train_seconds, 3),
-                evaluation=ev.aggregates(), note=self.note,
+                out=str(self.out), state="failed", resumed_from=self.status.get("resumed_from"),
+                timesteps=self.status.get("timesteps"), error=msg,
             )
-        except BaseException as exc:
-            if isinstance(exc, Exception) and received_signal() is None:
-                msg = f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
-                full = disk_full_cause(exc)
-                if full is not None:
-                    msg = disk_full_message(full, f"trial {self.out}")
-                # a full disk may refuse these too: the atomic writes leave the old files
-                # whole, and the failed temporary files are gone, so usually they fit
-                with contextlib.suppress(OSError):
-                    atomic_write_text(self.out / ERROR_FILE, traceback.format_exc())
-                try:
-                    self.write_status(state="failed", error=msg, finished=now_iso())
-                except OSError:
-                    if full is None:
-                        raise
-                if full is not None:  # every other trial would fail the same way: stop here
-                    raise DiskFullError(full.errno, msg) from None
-                return TrialResult(
-                    label=spec.label or spec.extractor, extractor=spec.extractor, seed=spec.seed,
-                    out=str(self.out), state="failed", resumed_from=self.status.get("resumed_from"),
-                    timesteps=self.status.get("timesteps"), error=msg,
-                )
-            # Ctrl-C, SIGTERM/SIGHUP (drivefx_core.interrupt), ray.cancel, a Ray worker's
-            # SystemExit, or an error caused by the stop (a SubprocVecEnv worker killed by
-            # the same signal): never leave the trial "running"
-            self.record_interruption(exc)
-            if isinstance(exc, Exception):
-                raise Interrupted(received_signal()) from exc
-            raise
-        finally:
-            if progress is not None:
-                progress._on_training_end()
-            if logger is not None:
+        # Ctrl-C, SIGTERM/SIGHUP (drivefx_core.interrupt), ray.cancel, a Ray worker's
+        # SystemExit, or an error caused by the stop (a SubprocVecEnv worker killed by
+        # the same signal): never leave the trial "running"
+        self.record_interruption(exc)
+        if isinstance(exc, Exception):
+            raise Interrupted(received_signal()) from exc
+        raise exc
+
+    def close(self) -> None:
+        """Stop the progress bar, close the logger and the envs (also after an error)."""
+        if self.progress is not None:
+            self.progress.on_training_end()  # stops the bar if learn() did not get to it
+        if self.logger is not None:
+            with contextlib.suppress(Exception):
+                self.logger.close()
+        for env in (self.vec_env, self.eval_env):
+            if env is not None:
                 with contextlib.suppress(Exception):
-                    logger.close()
-            for env in (vec_env, eval_env):
-                if env is not None:
-                    with contextlib.suppress(Exception):
-                        env.close()
+                    env.close()
 
 
 def run_trial(spec: TrialSpec | Mapping[str, Any]) -> TrialResult:
@@ -816,7 +852,7 @@ def run_trial(spec: TrialSpec | Mapping[str, Any]) -> TrialResult:
 def _repair_curve(out: Path, record: Mapping[str, Any] | None) -> str | None:
     """A finished trial's ``eval_curve.csv`` without its final row: rewrite that row from
     ``evaluation.json`` and keep the readable periodic rows (the damaged file is kept)."""
-    fields, rows = _read_csv(out / EVAL_CURVE_FILE)
+    fields, rows = read_csv(out / EVAL_CURVE_FILE)
     if record is None or (fields == _TrialRun.CURVE_FIELDS and any(r.get("kind") == "final" for r in rows)):
         return None
     kept = [r for r in rows if fields == _TrialRun.CURVE_FIELDS and r.get("kind") == "periodic"]
@@ -882,6 +918,7 @@ def make_trial_spec(
 
 
 __all__ = [
+    "finished_result",
     "DrivefxError",
     "TrialResult",
     "TrialSpec",

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from drivefx_core.extractor import build_extractor
-from drivefx_core.introspect import count_parameters, flops_per_observation, human
+from drivefx_core.introspect import count_parameters, flops_per_observation
+from drivefx_core.numbers import human
 from tests.conftest import run_cli
 
 #: nature_cnn (Mnih et al. 2015): (out_channels, kernel, stride) per conv, then Linear + ReLU

@@ -12,8 +12,8 @@ from rich.console import Console
 from rich.table import Table
 
 from drivefx_core.errors import ConfigError
-from drivefx_core.introspect import human
 from drivefx_core.measure.bench import TRAIN_BATCH, run_bench
+from drivefx_core.numbers import human
 from drivefx_core.provenance import atomic_write_text
 
 CHANNELS_LAST = {"false": False, "true": True, "auto": "auto"}

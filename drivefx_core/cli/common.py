@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import click
 
-from drivefx_core.errors import ConfigError
+from drivefx_core.numbers import not_positive_int
 
 
 def positive_int(value: str | None, what: str) -> int | None:
@@ -16,9 +16,9 @@ def positive_int(value: str | None, what: str) -> int | None:
     try:
         number = int(str(value).replace("_", ""))
     except ValueError:
-        raise ConfigError(f"{what} must be a positive integer, got {value!r}.") from None
+        raise not_positive_int(what, value) from None
     if number < 1:
-        raise ConfigError(f"{what} must be a positive integer, got {value!r}.")
+        raise not_positive_int(what, value)
     return number
 
 

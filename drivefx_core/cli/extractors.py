@@ -6,16 +6,17 @@ import json
 from typing import Any
 
 import click
-import gymnasium as gym
-import numpy as np
 import torch
 from rich.console import Console
 from rich.table import Table
 
-from drivefx_core.errors import ConfigError, DrivefxError
+from drivefx_core.errors import ConfigError, DrivefxError, first_line
 from drivefx_core.extractor import DrivefxExtractor
-from drivefx_core.introspect import count_parameters, flops_per_observation, human
+from drivefx_core.introspect import count_parameters, flops_per_observation
+from drivefx_core.model.extractor import image_space
 from drivefx_core.model.weights import candidate_files
+from drivefx_core.numbers import human
+from drivefx_core.options import PAPER_OBS_SHAPE
 from drivefx_core.registry import get_registry
 from drivefx_core.spec import ExtractorSpec
 
@@ -30,10 +31,6 @@ def _check_input(stack: int, size: int) -> None:
         raise ConfigError(f"--stack must be an integer in [1, {MAX_STACK}] (frames per observation), got {stack}.")
     if not 8 <= size <= MAX_SIZE:
         raise ConfigError(f"--size must be an integer in [8, {MAX_SIZE}] pixels, got {size}.")
-
-
-def _space(stack: int, size: int) -> gym.spaces.Box:
-    return gym.spaces.Box(0, 255, (stack, size, size), np.uint8)
 
 
 def _row(spec: ExtractorSpec) -> dict[str, Any]:
@@ -60,9 +57,9 @@ def _count_params(name: str) -> int:
     """Parameters of the paper-sized extractor, built on the meta device (no memory, no compute)."""
     try:
         with torch.device("meta"):
-            return count_parameters(DrivefxExtractor(_space(1, 150), extractor=name))[0]
+            return count_parameters(DrivefxExtractor(image_space(PAPER_OBS_SHAPE), extractor=name))[0]
     except Exception:  # some factories do real-tensor work at build time
-        return count_parameters(DrivefxExtractor(_space(1, 150), extractor=name))[0]
+        return count_parameters(DrivefxExtractor(image_space(PAPER_OBS_SHAPE), extractor=name))[0]
 
 
 def extractor_rows(pattern: str = "*") -> list[dict[str, Any]]:
@@ -130,13 +127,13 @@ def describe_command(name: str, stack: int, size: int, pretrained: bool) -> None
     _check_input(stack, size)
     spec = get_registry().get(name)
     try:
-        ext = DrivefxExtractor(_space(stack, size), extractor=spec.name, pretrained=pretrained)
+        ext = DrivefxExtractor(image_space((stack, size, size)), extractor=spec.name, pretrained=pretrained)
         total, trainable = count_parameters(ext)
         flops = flops_per_observation(ext, (stack, size, size))
     except DrivefxError:
         raise
     except Exception as exc:  # e.g. an input too small for the backbone's strides
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        first = first_line(exc)
         raise ConfigError(
             f"extractor {spec.name!r} cannot take a ({stack}, {size}, {size}) input: "
             f"{type(exc).__name__}: {first[:200]}; try another --size or --stack."

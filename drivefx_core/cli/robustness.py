@@ -7,6 +7,7 @@ import math
 import click
 
 from drivefx_core.cli.common import console, positive_int
+from drivefx_core.errors import first_line
 
 
 def _fmt(x, nd: int = 1) -> str:
@@ -95,7 +96,7 @@ def robustness_after_compare(study) -> dict | None:
     except KeyboardInterrupt:
         raise
     except Exception as exc:
-        first = (str(exc).strip().splitlines() or [""])[0]
+        first = first_line(exc)
         click.echo(f"Warning: no robustness matrix ({type(exc).__name__}: {first}); the study is fine: "
                    f"retry with `drivefx robustness {study}`.", err=True)
         return None

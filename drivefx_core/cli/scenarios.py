@@ -6,13 +6,13 @@ import json
 
 import click
 
+from drivefx_core.scenarios import list_scenarios
+
 
 @click.command("scenarios")
 @click.option("--json", "as_json", is_flag=True, help="Print the scenarios as a JSON list.")
 def scenarios_command(as_json: bool) -> None:
     """List the driving scenarios (the default, paper, first)."""
-    from drivefx_core.scenarios import list_scenarios
-
     scenarios = list_scenarios()
     if as_json:
         click.echo(json.dumps([s.to_dict() for s in scenarios], indent=2))

@@ -31,7 +31,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from drivefx_core.errors import ConfigError
+from drivefx_core.errors import ConfigError, first_line
 from drivefx_core.interrupt import received
 from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
 from drivefx_core.trial import (
@@ -40,8 +40,10 @@ from drivefx_core.trial import (
     STATUS_FILE,
     TrialResult,
     TrialSpec,
+    finished_result,
     is_done,
     read_result,
+    run_trial,
 )
 
 #: set in every job's environment unless already set (why: the module doc)
@@ -125,14 +127,13 @@ class LocalPoolExecutor:
         results: list[TrialResult | None] = [None] * len(specs)
         todo: list[int] = []
         for i, spec in enumerate(specs):
-            if is_done(spec.out):  # what run_trial would do, without a process
-                res = read_result(spec.out, spec.label, spec.extractor, spec.seed)
-                res.skipped = True
-                results[i] = res
-                if on_result is not None:
-                    on_result(res)
-            else:
+            res = finished_result(spec)  # what run_trial would do, without a process
+            if res is None:
                 todo.append(i)
+                continue
+            results[i] = res
+            if on_result is not None:
+                on_result(res)
         workdir = Path(tempfile.mkdtemp(prefix="drivefx-jobs-"))
         running: dict[int, tuple[subprocess.Popen, Path]] = {}
         try:
@@ -208,7 +209,6 @@ def _job_main(argv: Sequence[str]) -> int:
     import torch
 
     torch.set_num_threads(max(1, int(threads)))  # train.torch_threads, if set, still wins
-    from drivefx_core.trial import run_trial
 
     spec = json.loads(Path(spec_path).read_text(encoding="utf-8"))
     try:
@@ -216,7 +216,7 @@ def _job_main(argv: Sequence[str]) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as exc:  # outside run_trial's own net (it records failures inside a trial)
-        first = (str(exc).strip().splitlines() or [""])[0]
+        first = first_line(exc)
         atomic_write_json(Path(result_path), {"error_outside_trial": f"{type(exc).__name__}: {first}"})
         return 1
     atomic_write_json(Path(result_path), asdict(res))

@@ -37,7 +37,7 @@ from typing import Any
 # run pygame envs, was seen to segfault (the end-of-compare report counts FLOPs).
 import torch.utils.flop_counter  # noqa: F401, E402  isort: skip
 
-from drivefx_core.errors import ConfigError, DrivefxError
+from drivefx_core.errors import ConfigError, DrivefxError, error_line, first_line
 from drivefx_core.interrupt import stop_on_signals
 from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
 from drivefx_core.trial import (
@@ -47,8 +47,10 @@ from drivefx_core.trial import (
     STATUS_FILE,
     TrialResult,
     TrialSpec,
+    finished_result,
     is_done,
     read_result,
+    run_trial,
 )
 
 RAY_EXTRA = "pip install 'drivefx[ray]'"
@@ -121,8 +123,6 @@ def shared_anchor(folder: str | os.PathLike) -> str:
 def _run_trial_task(spec: dict[str, Any], threads: int, anchor: str | None = None) -> dict[str, Any]:
     """The body of one Ray task (runs on a worker): check storage, cap torch threads, run."""
     import torch
-
-    from drivefx_core.trial import run_trial
 
     if anchor and not os.path.isdir(anchor):
         import socket
@@ -340,7 +340,7 @@ class RayExecutor:
         except Exception as exc:
             where = f"connect to the Ray cluster at {self.address!r}" if self.address else \
                 "start a local Ray cluster"
-            first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+            first = first_line(exc)
             raise DrivefxError(f"cannot {where}: {type(exc).__name__}: {first}") from None
         return True
 
@@ -415,12 +415,11 @@ class RayExecutor:
             res = TrialResult(**ray.get(ref))
         except ray.exceptions.RayTaskError as exc:  # raised inside the trial, outside run_trial's net
             cause = getattr(exc, "cause", None) or exc
-            text = str(cause).strip()
-            msg = f"{type(cause).__name__}: {text.splitlines()[0]}" if text else type(cause).__name__
+            msg = error_line(cause)
             return self._failed(spec, msg, str(exc))
         except ray.exceptions.RayError as exc:  # worker or node lost more than max_retries times
             text = str(exc).strip()
-            first = text.splitlines()[0] if text else ""
+            first = first_line(exc)
             msg = (f"Ray lost the trial's worker {self.max_retries + 1} time(s) ({type(exc).__name__}"
                    f"{': ' + first[:200] if first else ''}); rerun to resume from its last checkpoint")
             return self._failed(spec, msg, text)
@@ -448,15 +447,14 @@ class RayExecutor:
         self.board = board = ProgressBoard(specs)
         todo = []
         for i, spec in enumerate(specs):
-            if is_done(spec.out):  # what run_trial would do, without a task
-                res = read_result(spec.out, spec.label, spec.extractor, spec.seed)
-                res.skipped = True
-                results[i] = res
-                board.finish(i, res)
-                if on_result is not None:
-                    on_result(res)
-            else:
+            res = finished_result(spec)  # what run_trial would do, without a task
+            if res is None:
                 todo.append(i)
+                continue
+            results[i] = res
+            board.finish(i, res)
+            if on_result is not None:
+                on_result(res)
         if not todo:
             return [r for r in results if r is not None]
         started = self._connect(ray)

@@ -51,7 +51,7 @@ from drivefx_core.config import check_device
 from drivefx_core.errors import ConfigError, UnknownExtractorError
 from drivefx_core.extractor import build_extractor, policy_kwargs
 from drivefx_core.introspect import count_parameters, flops_per_observation
-from drivefx_core.options import check_fused_adam, check_speed_options
+from drivefx_core.options import PAPER_OBS_SHAPE, check_fused_adam, check_speed_options
 from drivefx_core.registry import get_registry
 from drivefx_core.scenarios import get_scenario, make_vec_env
 from drivefx_core.scenarios.rendering import ensure_headless_video_driver
@@ -226,7 +226,7 @@ def _memory_worker(args: Mapping[str, Any]) -> dict[str, Any]:
 
 def bench_extractor(
     extractor: str,
-    obs_shape: Sequence[int] = (1, 150, 150),
+    obs_shape: Sequence[int] = PAPER_OBS_SHAPE,
     *,
     device: Any = "auto",
     repeats: int = 5,
@@ -465,7 +465,7 @@ def ppo_throughput(
 class ImageSpaceEnv(gym.Env):
     """Stand-in env with a scenario's spaces (uint8 image, 1-D steering), to construct PPO."""
 
-    def __init__(self, obs_shape: Sequence[int] = (1, 150, 150)) -> None:
+    def __init__(self, obs_shape: Sequence[int] = PAPER_OBS_SHAPE) -> None:
         self.observation_space = image_space(obs_shape)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
 

@@ -152,9 +152,8 @@ class ConcreteExtractor(BaseFeaturesExtractor):
     :param weights: explicit local weights file (safetensors or torch state dict); implies pretrained.
     :param norm: BatchNorm handling, ``freeze`` | ``train`` | ``group`` (see :mod:`drivefx_core.model.norm`).
     :param resize: resize frames to the backbone's native size first.
-    :param precision: ``fp32`` (default) | ``bf16`` (autocast in the extractor, fp32 output) |
-        ``auto`` (measured per backbone and machine, :func:`drivefx_core.speed.resolve_speed`).
-    :param channels_last: ``False`` (default) | ``True`` (NHWC weights and input) | ``auto``.
+    :param precision: ``fp32`` (default) | ``bf16`` (autocast in the extractor, fp32 output).
+    :param channels_last: ``False`` (default) | ``True`` (NHWC weights and input).
     :param compile: run the forward through ``torch.compile`` (default ``False``).
     :param options: the backbone's own options (``drivefx describe NAME`` lists them).
 

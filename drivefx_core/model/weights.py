@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from drivefx_core.errors import WeightsError
+from drivefx_core.errors import WeightsError, first_line
 from drivefx_core.spec import ExtractorSpec
 
 WEIGHTS_DIR_ENV = "DRIVEFX_WEIGHTS_DIR"
@@ -72,7 +72,7 @@ def read_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
         else:
             state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        first = first_line(exc)
         if "weights_only" in str(exc) or "Weights only load failed" in first:
             # torch's advice (weights_only=False) would run code from the file: never pass it on
             first = "it holds Python objects besides tensors, which drivefx never unpickles"

@@ -21,12 +21,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivefx_core.errors import first_line
+from drivefx_core.numbers import check_positive_int
 from drivefx_core.provenance import atomic_write_json, now_iso
 from drivefx_core.report.baselines import baseline_section
 from drivefx_core.report.data import ArmData, StudyData, TrialData, load_study
 from drivefx_core.report.power import method as power_method
 from drivefx_core.report.power import seed_power
 from drivefx_core.report.stats import DEFAULT_REPS, METRICS, MetricStats, metric_stats
+from drivefx_core.study import check_out_dir
 
 REPORT_DIR = "report"
 REPORT_FORMAT = 1
@@ -166,7 +169,7 @@ def _media(study: StudyData, out: Path, log: Callable[[str], None]) -> tuple[dic
                 files.append(png)
             media[arm.label] = rec
         except Exception as exc:
-            first = (str(exc).strip().splitlines() or [""])[0]
+            first = first_line(exc)
             media[arm.label] = {"error": f"{type(exc).__name__}: {first}", "trial": t.rel_folder}
             warnings.append(f"No animation or attention map for {arm.label}: {type(exc).__name__}: {first}")
     return media, warnings, files, figures
@@ -196,15 +199,11 @@ def build_report(
     Raises ``ConfigError`` when ``study`` is not a study folder; a failed or missing
     trial is reported, never raised.
     """
-    from drivefx_core.errors import ConfigError
     from drivefx_core.report.cost import DEFAULT_LATENCY_REPS, arm_costs
     from drivefx_core.report.document import write_documents
     from drivefx_core.report.figures import learning_curves_figure, save, scores_figure
-    from drivefx_core.study import check_out_dir
-
     say = log or (lambda _msg: None)
-    if isinstance(reps, bool) or not isinstance(reps, int) or reps < 1:
-        raise ConfigError(f"reps must be a positive integer, got {reps!r}.")
+    check_positive_int(reps, "reps")
     data = load_study(study)
     out_p = Path(out).expanduser() if out is not None else data.path / REPORT_DIR
     check_out_dir(out_p, what="report folder")
@@ -314,7 +313,7 @@ def report_after_compare(study: str | os.PathLike, echo: Callable[[str], None] |
     except KeyboardInterrupt:
         raise
     except Exception as exc:
-        first = (str(exc).strip().splitlines() or [""])[0]
+        first = first_line(exc)
         say(f"Warning: the report could not be written ({type(exc).__name__}: {first}); "
             f"the study is fine: retry with `drivefx report {study}`.")
         return None

@@ -13,44 +13,24 @@ from __future__ import annotations
 
 import statistics
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
+from drivefx_core.config import Config
+from drivefx_core.errors import first_line
+from drivefx_core.evaluation import observation_space as config_observation_space
+from drivefx_core.extractor import build_extractor, loading_saved_model
+from drivefx_core.introspect import count_parameters, flops_per_observation
+from drivefx_core.measure.bench import latency_fn
+from drivefx_core.options import SPEED_DEFAULTS
 from drivefx_core.report.data import ArmData, StudyData
 
-SPEED_OPTIONS = ("precision", "channels_last", "compile")
 DEFAULT_LATENCY_REPS = 20
 
 
 def observation_space(study: StudyData, trial_config: Mapping[str, Any] | None = None):
     """The observation space of the study's scenario with its env settings."""
-    from drivefx_core.config import Config
-    from drivefx_core.evaluation import env_options
-    from drivefx_core.scenarios import make_env
-
-    cfg = Config.from_dict(dict(trial_config or study.config))
-    env = make_env(cfg.env.scenario, **env_options(cfg.env.stack_size, cfg.env.config))
-    try:
-        return env.observation_space
-    finally:
-        env.close()
-
-
-def _latency_fn(module, obs_shape, device: str) -> Callable[[], Any]:
-    try:
-        from drivefx_core.measure.bench import latency_fn
-    except ImportError:  # pragma: no cover - bench is part of core
-        import torch
-
-        x = torch.rand((1, *obs_shape))
-
-        def latency_fn_local() -> Any:
-            module.eval()
-            with torch.no_grad():
-                return module(x)
-
-        return latency_fn_local
-    return latency_fn(module, obs_shape, device)
+    return config_observation_space(Config.from_dict(dict(trial_config or study.config)))
 
 
 def measure_cost(extractor: str, obs_space: Any, kwargs: Mapping[str, Any],
@@ -58,17 +38,14 @@ def measure_cost(extractor: str, obs_space: Any, kwargs: Mapping[str, Any],
     """``params``, ``trainable_params``, ``flops`` and ``latency_ms`` (median) of one extractor."""
     import torch
 
-    from drivefx_core.extractor import build_extractor, loading_saved_model
-    from drivefx_core.introspect import count_parameters, flops_per_observation
-
-    kw = {k: v for k, v in kwargs.items() if k not in SPEED_OPTIONS}
+    kw = {k: v for k, v in kwargs.items() if k not in SPEED_DEFAULTS}
     torch.manual_seed(0)
     with loading_saved_model():  # the structure only: pretrained files are not needed
         ext = build_extractor(extractor, obs_space, **kw)
     total, trainable = count_parameters(ext)
     shape = tuple(int(s) for s in obs_space.shape)
     flops = flops_per_observation(ext, shape)
-    fwd = _latency_fn(ext, shape, "cpu")
+    fwd = latency_fn(ext, shape, "cpu")
     for _ in range(3):
         fwd()
     times = []
@@ -107,7 +84,7 @@ def arm_costs(study: StudyData, latency_reps: int = DEFAULT_LATENCY_REPS) -> dic
             out[arm.label] = measure_cost(arm.extractor, space, arm.extractor_kwargs(study.config),
                                           latency_reps)
         except Exception as exc:
-            first = (str(exc).strip().splitlines() or [""])[0]
+            first = first_line(exc)
             out[arm.label] = {"error": f"{type(exc).__name__}: {first}"}
     return out
 

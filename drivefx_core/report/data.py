@@ -7,16 +7,15 @@ why, so the report can name it instead of breaking.
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from drivefx_core.config import Config
 from drivefx_core.errors import ConfigError
-from drivefx_core.provenance import read_json
+from drivefx_core.provenance import read_csv, read_json
 from drivefx_core.trial import (
     CONFIG_FILE,
     EVAL_CURVE_FILE,
@@ -97,8 +96,6 @@ class ArmData:
             if t.config and isinstance(t.config.get("extractor_kwargs"), dict):
                 return dict(t.config["extractor_kwargs"])
         if study_config:
-            from drivefx_core.config import Config
-
             cfg = Config.from_dict(study_config)
             return cfg.extractor_kwargs(self.extractor, pretrained=True if self.pretrained else None)
         return {}
@@ -168,11 +165,8 @@ def _float(x: Any) -> float:
 
 
 def read_csv_rows(path: Path) -> list[dict[str, str]]:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError:
-        return []
-    return [r for r in csv.DictReader(io.StringIO(text)) if None not in r]
+    """The rows of a trial's CSV log, short rows kept (their missing cells read as NaN)."""
+    return read_csv(path, complete_rows=False)[1]
 
 
 def read_train_curve(folder: Path) -> list[tuple[float, float]]:

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from drivefx_core.numbers import human
 from drivefx_core.provenance import atomic_write_text
 
 Block = tuple[Any, ...]
@@ -33,15 +34,6 @@ def _est(e: dict[str, Any] | None, nd: int) -> str:
         return "n/a"
     ci = e.get("ci95")
     return f"{_num(e['value'], nd)} [{_num(ci[0], nd)}, {_num(ci[1], nd)}]" if ci else f"{_num(e['value'], nd)} (CI n/a)"
-
-
-def _human(n: Any) -> str:
-    if not isinstance(n, (int, float)):
-        return "n/a"
-    for unit, scale in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
-        if abs(n) >= scale:
-            return f"{n / scale:.2f}{unit}"
-    return str(int(n))
 
 
 def blocks(rec: dict[str, Any]) -> list[Block]:
@@ -111,7 +103,7 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
         if "error" in c:
             rows.append([a["label"], "n/a", "n/a", "n/a", _est(ret, 2), _est(surv, 2)])
         else:
-            rows.append([a["label"], _human(c["params"]), _human(c["flops"]),
+            rows.append([a["label"], human(c["params"]), human(c["flops"]),
                          f"{c['latency_ms']:.3f} (x{c['latency_reps']}, {c['torch_threads']} thr)",
                          _est(ret, 2), _est(surv, 2)])
     b.append(("table", ["extractor", "parameters", "FLOPs / obs", "latency ms (batch 1)",

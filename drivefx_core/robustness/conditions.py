@@ -25,7 +25,12 @@ from typing import Any
 import drivefx_core.robustness.perturbations as P
 from drivefx_core.config import Config
 from drivefx_core.errors import ConfigError
-from drivefx_core.provenance import read_json
+from drivefx_core.evaluation import env_options, eval_seeds, evaluate
+from drivefx_core.extractor import loading_saved_model
+from drivefx_core.numbers import check_positive_int
+from drivefx_core.provenance import atomic_write_json, fingerprint, read_json
+from drivefx_core.scenarios import get_scenario, list_scenarios, make_env
+from drivefx_core.study import check_out_dir
 
 IN_DISTRIBUTION = "in_distribution"
 #: env config keys that carry over to another scenario (the rest is scenario-specific)
@@ -74,8 +79,6 @@ class Condition:
 
 def parse_condition(scenario: str | None = None, perturb: Sequence[str] = ()) -> Condition:
     """A condition from ``--scenario NAME`` and ``--perturb KIND=LEVEL`` strings."""
-    from drivefx_core.scenarios import get_scenario
-
     name = get_scenario(scenario).name if scenario else None
     items = [P.parse_perturb(t) for t in perturb]
     seen = [n for n, _ in items]
@@ -106,8 +109,6 @@ class TrialRun:
         return self.folder / "model.zip"
 
     def eval_seeds(self, episodes: int | None = None) -> list[int]:
-        from drivefx_core.evaluation import eval_seeds
-
         return eval_seeds(episodes or self.config.eval.episodes, self.config.eval.first_seed)
 
 
@@ -134,8 +135,6 @@ def load_trial(run: str | os.PathLike) -> TrialRun:
 
 def compatible_scenarios(scenario: str) -> list[str]:
     """The other scenarios with the same action space as ``scenario`` (paper: highway, merge)."""
-    from drivefx_core.scenarios import get_scenario, list_scenarios
-
     own = get_scenario(scenario)
     return [s.name for s in list_scenarios() if s.name != own.name and s.action_space == own.action_space]
 
@@ -143,8 +142,6 @@ def compatible_scenarios(scenario: str) -> list[str]:
 def check_action_space(trained_on: str, target: str, who: str = "the trial was",
                        policy: str = "its policy") -> None:
     """Refuse, in one line, a target scenario whose action space the policy was not trained for."""
-    from drivefx_core.scenarios import get_scenario
-
     own, tgt = get_scenario(trained_on), get_scenario(target)
     if tgt.action_space != own.action_space:
         ok = ", ".join(compatible_scenarios(own.name)) or "none"
@@ -157,8 +154,6 @@ def check_action_space(trained_on: str, target: str, who: str = "the trial was",
 
 def check_condition(trial: TrialRun, condition: Condition) -> None:
     """Refuse, in one line and before any episode, what cannot be evaluated (no env is made)."""
-    from drivefx_core.scenarios import get_scenario
-
     target = get_scenario(condition.scenario or trial.scenario)
     check_action_space(trial.scenario, target.name)
     for name, _ in condition.perturbations:
@@ -167,8 +162,6 @@ def check_condition(trial: TrialRun, condition: Condition) -> None:
 
 def env_settings(trial: TrialRun, condition: Condition) -> tuple[str, dict[str, Any]]:
     """``(scenario, make_env options)`` of ``condition`` for ``trial``."""
-    from drivefx_core.evaluation import env_options
-
     target = condition.scenario or trial.scenario
     base = dict(trial.config.env.config or {})
     if target != trial.scenario:
@@ -185,9 +178,6 @@ def make_condition_env(trial: TrialRun, condition: Condition, model: Any = None,
     observation perturbations (every episode resets with its seed, so reuse changes
     nothing; the caller closes them). Without it the env is the caller's to close.
     """
-    from drivefx_core.provenance import fingerprint
-    from drivefx_core.scenarios import make_env
-
     check_condition(trial, condition)
     target, opts = env_settings(trial, condition)
     key = fingerprint({"scenario": target, **opts})
@@ -224,8 +214,6 @@ def load_model(trial: TrialRun):
     """The trial's PPO model on the CPU."""
     from stable_baselines3 import PPO
 
-    from drivefx_core.extractor import loading_saved_model
-
     with loading_saved_model():
         return PPO.load(trial.model_path, device="cpu")
 
@@ -236,8 +224,6 @@ def evaluate_trial(trial: TrialRun, condition: Condition, seeds: Sequence[int], 
 
     ``env_cache``: see :func:`make_condition_env` (the caller closes its envs).
     """
-    from drivefx_core.evaluation import evaluate
-
     check_condition(trial, condition)
     model = model if model is not None else load_model(trial)
     env = make_condition_env(trial, condition, model, env_cache)
@@ -258,14 +244,10 @@ def evaluate_run_under(
     out: str | os.PathLike | None = None,
 ):
     """``drivefx evaluate RUN --scenario NAME --perturb KIND=LEVEL``: everything checked first."""
-    from drivefx_core.provenance import atomic_write_json
-    from drivefx_core.study import check_out_dir
-
     trial = load_trial(run)
     condition = parse_condition(scenario, perturb)
     check_condition(trial, condition)
-    if episodes is not None and (isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1):
-        raise ConfigError(f"--episodes must be a positive integer, got {episodes!r}.")
+    check_positive_int(episodes, "--episodes", none=True)
     if out is not None:
         out = Path(out).expanduser()
         if out.is_dir():

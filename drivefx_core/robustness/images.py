@@ -19,6 +19,9 @@ import numpy as np
 
 import drivefx_core.robustness.perturbations as P
 from drivefx_core.config import EVAL_SEED_FLOOR
+from drivefx_core.evaluation import env_options
+from drivefx_core.scenarios import get_scenario, make_env
+from drivefx_core.scenarios.rendering import EGO_COLOR, OPPONENT_COLOR, grey_level
 
 EXAMPLE_STEPS = 5
 #: bump when the figure changes: cached example grids are redrawn
@@ -45,9 +48,6 @@ def example_frames(
     steps: int = EXAMPLE_STEPS,
 ) -> dict[str, list[np.ndarray]]:
     """perturbation name -> the frames of levels 0..3 (those defined for ``scenario``)."""
-    from drivefx_core.evaluation import env_options
-    from drivefx_core.scenarios import make_env
-
     base_cfg = dict(config or {})
     base = make_env(scenario, **env_options(stack_size, base_cfg or None))
     out: dict[str, list[np.ndarray]] = {}
@@ -80,7 +80,6 @@ def _short(v: Any) -> str:
 
 def _label(name: str, v: Any) -> str:
     if name == "grey_weights":  # the weights themselves do not fit: the greys they give
-        from drivefx_core.scenarios.rendering import EGO_COLOR, OPPONENT_COLOR, grey_level
 
         return f"ego {grey_level(EGO_COLOR, v)}, opp. {grey_level(OPPONENT_COLOR, v)}"
     return _short(v)
@@ -89,10 +88,6 @@ def _label(name: str, v: Any) -> str:
 def pick_seed(scenario: str, config: Mapping[str, Any] | None, stack_size: int | None,
               seeds: list[int], steps: int = EXAMPLE_STEPS) -> int:
     """The seed among ``seeds`` whose example frame shows the most opponent pixels."""
-    from drivefx_core.evaluation import env_options
-    from drivefx_core.scenarios import get_scenario, make_env
-    from drivefx_core.scenarios.rendering import OPPONENT_COLOR, grey_level
-
     obs_cfg = {**get_scenario(scenario).config["observation"], **dict((config or {}).get("observation") or {})}
     grey = grey_level(OPPONENT_COLOR, tuple(obs_cfg["weights"]))
     env = make_env(scenario, **env_options(stack_size, dict(config or {}) or None))

@@ -35,7 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import drivefx_core.robustness.perturbations as P
-from drivefx_core.errors import ConfigError
+from drivefx_core.errors import ConfigError, first_line
+from drivefx_core.numbers import check_positive_int
 from drivefx_core.provenance import (
     atomic_write_json,
     atomic_write_text,
@@ -43,6 +44,7 @@ from drivefx_core.provenance import (
     now_iso,
     read_json,
 )
+from drivefx_core.report.data import load_study
 from drivefx_core.robustness.conditions import (
     IN_DISTRIBUTION,
     Condition,
@@ -53,7 +55,9 @@ from drivefx_core.robustness.conditions import (
     evaluate_trial,
     load_model,
     load_trial,
+    parse_condition,
 )
+from drivefx_core.scenarios import get_scenario, list_scenarios
 
 ROBUSTNESS_DIR = "robustness"
 CELL_FORMAT = 1
@@ -89,8 +93,6 @@ def default_conditions(scenario: str, levels: Sequence[int] = (1, 2, 3),
     ``perturb``: names (all their ``levels``) or ``name=level``; ``scenarios``: target
     names. With either filter, only the conditions it names (plus in-distribution).
     """
-    from drivefx_core.scenarios import get_scenario
-
     notices: list[str] = []
     out = [Condition()]
     filtered = bool(perturb) or scenarios is not None
@@ -137,10 +139,7 @@ def plan_robustness(
     quick: bool = False,
 ) -> RobustnessPlan:
     """Validate the study and the filters and list trials x conditions; nothing runs."""
-    from drivefx_core.report.data import load_study
-
-    if episodes is not None and (isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1):
-        raise ConfigError(f"--episodes must be a positive integer, got {episodes!r}.")
+    check_positive_int(episodes, "--episodes", none=True)
     data = load_study(study)
     trials = []
     for arm in data.arms:
@@ -304,7 +303,7 @@ def run_robustness(
         try:
             _examples(plan)
         except Exception as exc:  # an example image never fails the matrix
-            first = (str(exc).strip().splitlines() or [""])[0]
+            first = first_line(exc)
             say(f"no example image: {type(exc).__name__}: {first}")
     return matrix
 
@@ -426,8 +425,6 @@ def write_matrix(plan: RobustnessPlan, *, reps: int | None = None, run: Mapping[
 
 def condition_from_id(cid: str) -> Condition:
     """The :class:`Condition` of an id (``scenario=merge+delay=1``)."""
-    from drivefx_core.robustness.conditions import parse_condition
-
     if cid == IN_DISTRIBUTION:
         return Condition()
     parts = cid.split("+")
@@ -436,8 +433,6 @@ def condition_from_id(cid: str) -> Condition:
 
 
 def _order(c: Condition) -> tuple:
-    from drivefx_core.scenarios import list_scenarios
-
     names = [s.name for s in list_scenarios()]
     perts = list(P.PERTURBATIONS)
     return (bool(c.perturbations), names.index(c.scenario) if c.scenario else -1,

@@ -35,6 +35,8 @@ import gymnasium
 import numpy as np
 
 from drivefx_core.errors import ConfigError, did_you_mean
+from drivefx_core.scenarios import get_scenario
+from drivefx_core.scenarios.rendering import GREY_WEIGHTS
 
 LEVELS = (0, 1, 2, 3)
 
@@ -75,8 +77,6 @@ def _fmt(v: Any) -> str:
 
 def _grey_mix(t: float) -> tuple[float, float, float]:
     """drivefx's weights moved a fraction ``t`` towards highway-env's (``t = 0`` is exact)."""
-    from drivefx_core.scenarios.rendering import GREY_WEIGHTS
-
     if t == 0:
         return tuple(float(w) for w in GREY_WEIGHTS)  # type: ignore[return-value]
     return tuple(round((1 - t) * a + t * b, 6) for a, b in zip(GREY_WEIGHTS, STOCK_GREY_WEIGHTS, strict=True))  # type: ignore[return-value]
@@ -162,8 +162,6 @@ def env_config(perturbations: Sequence[tuple[str, int]], scenario: str,
     Level 0 changes nothing. ``zoom`` multiplies the scaling in effect (the trial's
     override, else the scenario's).
     """
-    from drivefx_core.scenarios import get_scenario
-
     cfg = copy.deepcopy(dict(base or {}))
     obs = dict(cfg.get("observation") or {})
     for name, level in perturbations:

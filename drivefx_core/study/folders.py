@@ -1,0 +1,60 @@
+"""The study folder: its file names and the checks of an output path."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+from drivefx_core.config import Config
+from drivefx_core.errors import ConfigError
+
+STUDY_FILE = "study.json"
+
+
+SUMMARY_CSV = "summary.csv"
+
+
+SUMMARY_MD = "summary.md"
+
+
+LOCK_FILE = "study.lock"
+
+
+STUDY_FORMAT = 1
+
+
+def check_out_arg(out: str | os.PathLike | None, what: str = "--out") -> None:
+    """An empty ``--out ''`` would write into the current folder: refuse it."""
+    if out is not None and not str(out).strip():
+        raise ConfigError(f"{what} is empty; pass a folder path (e.g. {what} studies/demo) or leave "
+                          f"{what} out for the default folder.")
+
+
+def check_out_dir(out: str | os.PathLike, *, what: str = "output folder") -> Path:
+    """Refuse an output path that is a file or cannot be written; create the folder."""
+    p = Path(out).expanduser()
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{what} {str(p)!r} is a file, not a folder; pass a folder path with --out.")
+    parent = p
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise ConfigError(f"{what} {str(p)!r} cannot be created: {str(parent)!r} is a file.")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".drivefx-write-test-", dir=p)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(
+            f"{what} {str(p)!r} is not writable ({exc.strerror or type(exc).__name__}); "
+            "choose another --out folder."
+        ) from None
+    return p
+
+
+def default_study_dir(config: Config) -> Path:
+    """``studies/<scenario>_<steps>`` (``-pretrained`` appended for pretrained studies)."""
+    suffix = "-pretrained" if config.study.pretrained else ""
+    return Path("studies") / f"{config.env.scenario}_{config.train.steps}{suffix}"

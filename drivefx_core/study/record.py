@@ -1,0 +1,103 @@
+"""The plan of a study and its record, ``study.json`` (arms, seeds, trials, commands)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivefx_core.config import Config
+from drivefx_core.integrity import move_aside
+from drivefx_core.provenance import (
+    atomic_write_json,
+    fingerprint,
+    now_iso,
+    read_json,
+    versions,
+)
+from drivefx_core.study.folders import STUDY_FILE, STUDY_FORMAT
+from drivefx_core.trial import (
+    TrialSpec,
+    is_done,
+)
+
+
+@dataclass
+class Arm:
+    """One summary row: an extractor, with or without pretrained weights."""
+
+    label: str
+    extractor: str
+    pretrained: bool
+    folder: str
+    #: how the arm's "auto" speed options were made concrete (None: none was "auto")
+    speed_decision: dict[str, Any] | None = None
+
+
+@dataclass
+class StudyPlan:
+    out: Path
+    config: Config  # resolved (n_steps/batch_size fitted to the run)
+    arms: list[Arm]
+    seeds: list[int]
+    specs: list[TrialSpec]
+    notices: list[str] = field(default_factory=list)
+    settings: dict[str, Any] = field(default_factory=dict)
+    command: list[str] = field(default_factory=list)
+    repairs: list[str] = field(default_factory=list)  # one line per file a rerun repaired
+    recovered: dict[str, Any] = field(default_factory=dict)  # study.json rebuilt from trial folders
+
+    @property
+    def pending(self) -> list[TrialSpec]:
+        return [s for s in self.specs if not is_done(s.out)]
+
+
+def recorded_speed_decisions(out: Path) -> dict[str, dict[str, Any]]:
+    """The per-arm speed decisions an existing study.json holds (label -> decision)."""
+    old = read_json(out / STUDY_FILE) if out.is_dir() else None
+    if not isinstance(old, dict):
+        return {}
+    return {a["label"]: a["speed_decision"] for a in old.get("arms", [])
+            if isinstance(a, dict) and a.get("speed_decision") and "label" in a}
+
+
+def write_study_record(plan: StudyPlan) -> dict[str, Any]:
+    """Create or extend ``study.json`` (arms, seeds and trials are the union over runs)."""
+    path = plan.out / STUDY_FILE
+    old = read_json(path)
+    if not isinstance(old, dict):
+        if path.exists():  # damaged (plan_study checked the trial folders): keep it aside
+
+            move_aside(plan.out, STUDY_FILE)
+        old = plan.recovered
+    arms = {a["label"]: a for a in old.get("arms", [])}
+    for a in plan.arms:
+        rec = arms.setdefault(a.label, asdict(a))
+        if a.speed_decision and not rec.get("speed_decision"):
+            rec["speed_decision"] = a.speed_decision
+    trials = {(t["label"], t["seed"]): t for t in old.get("trials", [])}
+    for s in plan.specs:
+        trials.setdefault(
+            (s.label, s.seed),
+            {"label": s.label, "extractor": s.extractor, "seed": s.seed,
+             "folder": str(Path(s.out).relative_to(plan.out)), "fingerprint": s.fingerprint},
+        )
+    seeds = sorted(set(old.get("seeds", [])) | set(plan.seeds))
+    record = {
+        "format": STUDY_FORMAT,
+        "created": old.get("created", now_iso()),
+        "updated": now_iso(),
+        "scenario": plan.config.env.scenario,
+        "steps": plan.config.train.steps,
+        "arms": list(arms.values()),
+        "seeds": seeds,
+        "trials": sorted(trials.values(), key=lambda t: (list(arms).index(t["label"]), t["seed"])),
+        "settings_fingerprint": fingerprint(plan.settings),
+        "settings": plan.settings,
+        "notices": sorted(set(old.get("notices", [])) | set(plan.notices)),
+        "config": plan.config.to_dict(),
+        "commands": [*old.get("commands", []), {"time": now_iso(), "argv": plan.command}],
+        "versions": versions(),
+    }
+    atomic_write_json(path, record)
+    return record

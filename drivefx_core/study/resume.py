@@ -1,0 +1,155 @@
+"""Lock and resume policy: who may run a study folder, and what a rerun into it may change."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from drivefx_core.config import fingerprint_settings
+from drivefx_core.errors import ConfigError
+from drivefx_core.integrity import check_trial
+from drivefx_core.provenance import (
+    atomic_write_json,
+    diff_keys,
+    fingerprint,
+    now_iso,
+    pid_alive,
+    process_start,
+    read_json,
+    refuse_other_settings,
+)
+from drivefx_core.study.folders import LOCK_FILE, STUDY_FILE
+from drivefx_core.study.record import StudyPlan
+from drivefx_core.trial import check_trial_folder
+
+
+def check_existing_study(plan: StudyPlan) -> None:
+    """Refuse a folder another run holds, a non-study folder, or a study with other settings.
+
+    A damaged or missing ``study.json`` is rebuilt from the trial folders that agree;
+    damaged trial files are listed in ``plan.repairs`` (the run repairs them).
+    """
+    out = plan.out
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"output folder {str(out)!r} is a file, not a folder; pass a folder path with --out.")
+    lock = read_json(out / LOCK_FILE)
+    if isinstance(lock, dict) and lock.get("pid") != os.getpid() and _lock_holder_alive(lock):
+        raise ConfigError(
+            f"study {str(out)!r} is being run by another drivefx process (pid {lock['pid']}); "
+            "wait for it or stop it first."
+        )
+    old = read_json(out / STUDY_FILE)
+    if old is not None and not isinstance(old, dict):
+        old = None
+    if old is None and ((out / STUDY_FILE).exists() or any(out.glob("*/seed_*/status.json"))):
+        _recover_study_record(plan)  # damaged or deleted: the trial folders say what it held
+    elif old is None:
+        if (out / "config.json").exists():
+            raise ConfigError(
+                f"{str(out)!r} is a trial folder (drivefx train); give the study its own --out folder."
+            )
+        if out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir()):
+            raise ConfigError(
+                f"output folder {str(out)!r} is not empty and holds no drivefx study (study.json); "
+                "use a new or empty --out folder."
+            )
+    elif old.get("settings_fingerprint") != fingerprint(plan.settings):
+        refuse_other_settings(
+            f"study {str(out)!r} was run", old.get("settings", {}), plan.settings,
+            "rerun with the same settings to resume or extend it, or use another --out folder.",
+        )
+    for spec in plan.specs:
+        check_trial_folder(spec)
+        damage = check_trial(spec.out)
+        if damage.damaged:
+            plan.repairs.append(
+                f"{spec.label} seed {spec.seed}: {damage.describe()}; this run will {damage.plan_text()}."
+            )
+
+
+def _recover_study_record(plan: StudyPlan) -> None:
+    """``study.json`` is unreadable: rebuild it from the trial folders when they agree with
+    the requested settings (the damaged file goes to ``damaged/``); else one-line error."""
+    out = plan.out
+    want = fingerprint(fingerprint_settings(plan.config))
+    planned = {str(Path(s.out).relative_to(out)) for s in plan.specs}
+    arms: dict[str, dict[str, Any]] = {}
+    trials: list[dict[str, Any]] = []
+    for cfg_path in sorted(out.glob("*/seed_*/config.json")):
+        meta = read_json(cfg_path)
+        folder = str(cfg_path.parent.relative_to(out))
+        if not isinstance(meta, dict) or "settings" not in meta:
+            continue  # a damaged trial config: check_trial_folder judges the planned ones
+        kwargs = plan.config.extractor_kwargs(meta.get("extractor", ""),
+                                              pretrained=True if meta.get("pretrained") else None)
+        same = fingerprint(meta["settings"].get("config")) == want and (
+            folder in planned or fingerprint(dict(meta.get("extractor_kwargs", {}))) == fingerprint(kwargs))
+        if not same:
+            diffs = diff_keys(meta["settings"].get("config", {}), fingerprint_settings(plan.config))
+            what = "; ".join(diffs[:2]) or "extractor options differ"
+            raise ConfigError(
+                f"{str(out / STUDY_FILE)!r} is {'unreadable' if (out / STUDY_FILE).exists() else 'missing'} "
+                f"and trial {folder} was made with other "
+                f"settings ({what}): rerun with its settings to rebuild study.json, or use another "
+                "--out folder."
+            )
+        label = meta.get("label") or meta.get("extractor")
+        arms.setdefault(label, {"label": label, "extractor": meta.get("extractor"),
+                                "pretrained": bool(meta.get("pretrained")),
+                                "folder": str(Path(folder).parent)})
+        trials.append({"label": label, "extractor": meta.get("extractor"), "seed": meta.get("seed"),
+                       "folder": folder, "fingerprint": meta.get("fingerprint")})
+    plan.recovered = {"arms": list(arms.values()), "trials": trials,
+                      "seeds": sorted({t["seed"] for t in trials})}
+    why = "unreadable" if (out / STUDY_FILE).exists() else "missing"
+    plan.repairs.append(
+        f"{STUDY_FILE} is {why}: rebuilt from the {len(trials)} trial folder(s) that match these "
+        f"settings (the damaged file is kept in {out / 'damaged'})."
+    )
+
+
+def _lock_holder_alive(lock: Mapping[str, Any]) -> bool:
+    """The drivefx run that wrote ``lock`` still runs (same host, pid and start time).
+
+    A pid alone is not enough: after a crash or a reboot the system gives it to
+    another program, and the study would stay locked for no reason.
+    """
+    try:
+        pid = int(lock.get("pid", 0))
+    except (TypeError, ValueError):
+        return False
+    if lock.get("host") != _host() or not pid_alive(pid):
+        return False
+    started, now = lock.get("started"), process_start(pid)
+    if started is not None and now is not None:
+        return str(started) == now
+    try:  # a lock without a start time: at least the program must be Python (drivefx)
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            cmd = fh.read()
+    except OSError:
+        return True  # no /proc here: trust the pid
+    return b"python" in cmd or b"drivefx" in cmd
+
+
+def _host() -> str:
+    import socket
+
+    return socket.gethostname()
+
+
+@contextlib.contextmanager
+def study_lock(out: Path):
+    """Hold ``study.lock`` (pid, host, process start) while the study runs in this process."""
+    path = out / LOCK_FILE
+    atomic_write_json(path, {"pid": os.getpid(), "host": _host(), "since": now_iso(),
+                             "started": process_start(os.getpid())})
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            lock = read_json(path) or {}
+            if lock.get("pid") == os.getpid():
+                path.unlink()
