@@ -56,6 +56,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
+import ratio_helpers  # noqa: E402  (benchmarks/ratio_helpers.py, next to this script)
 from rich.console import Console  # noqa: E402
 from rich.table import Table  # noqa: E402
 
@@ -163,9 +164,9 @@ def extractor_overhead(obs_shape, samples: int, repeats: int, device: str) -> di
 
     net_arch = {"pi": [64, 64], "vf": [64, 64]}
     fns = {
-        "drivefx": bench.ppo_update_fn(obs_shape, policy_kwargs("nature_cnn", net_arch=net_arch),
+        "drivefx": ratio_helpers.ppo_update_fn(obs_shape, policy_kwargs("nature_cnn", net_arch=net_arch),
                                        samples=samples, device=device)[0],
-        "bare_sb3": bench.ppo_update_fn(obs_shape, {"features_extractor_class": NatureCNN,
+        "bare_sb3": ratio_helpers.ppo_update_fn(obs_shape, {"features_extractor_class": NatureCNN,
                                                     "features_extractor_kwargs": {"features_dim": 256},
                                                     "net_arch": net_arch},
                                         samples=samples, device=device)[0],
@@ -188,12 +189,12 @@ def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, reca
         s = resolve_speed(name, obs_shape, "auto", "auto", device, recalibrate=recalibrate,
                           fused_adam="auto")
         fns = {
-            "off": bench.ppo_update_fn(obs_shape, policy_kwargs(name), samples=samples, device=device)[0],
-            "on": bench.ppo_update_fn(obs_shape, policy_kwargs(name, **policy_speed_kwargs(s)),
+            "off": ratio_helpers.ppo_update_fn(obs_shape, policy_kwargs(name), samples=samples, device=device)[0],
+            "on": ratio_helpers.ppo_update_fn(obs_shape, policy_kwargs(name, **policy_speed_kwargs(s)),
                                       samples=samples, device=device)[0],
         }
         if compile_too:
-            fns["on+compile"] = bench.ppo_update_fn(
+            fns["on+compile"] = ratio_helpers.ppo_update_fn(
                 obs_shape, policy_kwargs(name, **{**policy_speed_kwargs(s), "compile": True}),
                 samples=samples, device=device)[0]
         log(f"(b) PPO update {name}: off vs {s['label']}")
@@ -215,7 +216,7 @@ def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, reca
             for r in range(sub_repeats):
                 for k in (("defaults", "all") if r % 2 == 0 else ("all", "defaults")):
                     log(f"(b) PPO update {name} fresh process {k} rep {r + 1}/{sub_repeats}")
-                    res = bench.update_in_subprocess(
+                    res = ratio_helpers.update_in_subprocess(
                         name, obs_shape, samples=samples, repeats=2, device=device,
                         speed=s if k == "all" else None, env=FAST_ENV if k == "all" else DEFAULT_ENV)
                     sub[k].append(med(res["seconds"]))
@@ -304,10 +305,10 @@ def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str,
             for which in order:
                 log(f"(d) PPO.learn {name} {which} run {r + 1}/{runs_per_cell}")
                 if which == "defaults":
-                    out = bench.ppo_in_subprocess(name, "paper", n_envs=1, rollout=rollout,
+                    out = ratio_helpers.ppo_in_subprocess(name, "paper", n_envs=1, rollout=rollout,
                                                   device=device, env=DEFAULT_ENV)
                 else:
-                    out = bench.ppo_in_subprocess(name, "paper", n_envs=n_envs_fast, rollout=rollout,
+                    out = ratio_helpers.ppo_in_subprocess(name, "paper", n_envs=n_envs_fast, rollout=rollout,
                                                   device=device, speed=s,
                                                   env=FAST_ENV if passive else DEFAULT_ENV)
                 runs[which].append(out)
@@ -352,7 +353,7 @@ def thread_settings(names, obs_shape, samples: int, repeats: int, device: str) -
             for k in order:
                 log(f"(e) {name} {k} rep {r + 1}/{repeats}")
                 env, n = variants[k]
-                res = bench.update_in_subprocess(name, obs_shape, samples=samples, repeats=2, device=device,
+                res = ratio_helpers.update_in_subprocess(name, obs_shape, samples=samples, repeats=2, device=device,
                                                  env=env, threads=n)
                 times[k].append(med(res["seconds"]))
         base = med(times["default"])

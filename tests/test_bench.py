@@ -11,6 +11,7 @@ import json
 import pytest
 from click.testing import CliRunner
 
+from benchmarks.ratio_helpers import ppo_update_fn
 from drivefx_core import policy_kwargs
 from drivefx_core.cli.main import cli
 from drivefx_core.errors import UnknownExtractorError
@@ -65,7 +66,7 @@ def test_ppo_throughput_and_update_timing():
     r = bench.ppo_throughput("nature_cnn", "paper", rollout=16, n_epochs=1, device="cpu")
     assert r["timed_steps"] == 16 and r["steps_per_s"] > 0
     assert 0 < r["rollout_seconds"] < r["seconds"]
-    fn, model = bench.ppo_update_fn((1, 64, 64), policy_kwargs("nature_cnn"), samples=64, device="cpu")
+    fn, model = ppo_update_fn((1, 64, 64), policy_kwargs("nature_cnn"), samples=64, device="cpu")
     fn()
     fn()
     assert model._n_updates == 2

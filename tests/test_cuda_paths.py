@@ -132,8 +132,8 @@ def test_auto_speed_is_measured_on_cuda(tmp_path, monkeypatch):
 @cuda
 def test_ppo_with_fused_adam_updates_on_cuda():
     """SB3 builds its Adam before moving the policy: fused Adam must still step on CUDA."""
+    from benchmarks.ratio_helpers import ppo_update_fn
     from drivefx_core.extractor import policy_kwargs
-    from drivefx_core.measure.bench import ppo_update_fn
 
     pk = policy_kwargs("nature_cnn", fused_adam=True, precision="bf16")
     fn, model = ppo_update_fn((1, 150, 150), pk, samples=128, device="cuda")

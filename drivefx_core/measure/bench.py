@@ -157,7 +157,7 @@ def measure_memory(
     if dev.type == "cuda":
         return _memory_worker(args)
     try:
-        return _run_worker("memory-worker", args, None, timeout)
+        return run_worker("memory-worker", args, None, timeout)
     except WorkerFailed as exc:
         return {"error": f"memory worker failed (exit {exc.returncode}): {exc.detail}"}
 
@@ -462,90 +462,7 @@ def ppo_throughput(
     }
 
 
-class ImageSpaceEnv(gym.Env):
-    """Stand-in env with a scenario's spaces (uint8 image, 1-D steering), to construct PPO."""
-
-    def __init__(self, obs_shape: Sequence[int] = PAPER_OBS_SHAPE) -> None:
-        self.observation_space = image_space(obs_shape)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        return np.zeros(self.observation_space.shape, np.uint8), {}
-
-    def step(self, action):
-        return np.zeros(self.observation_space.shape, np.uint8), 0.0, True, False, {}
-
-
-def ppo_update_fn(
-    obs_shape: Sequence[int],
-    policy_kwargs: Mapping[str, Any],
-    *,
-    samples: int = 256,
-    batch_size: int = TRAIN_BATCH,
-    device: Any = "auto",
-    seed: int = 0,
-) -> tuple[Callable[[], None], Any]:
-    """``(fn, model)``: ``fn()`` runs SB3's real ``PPO.train()`` for one epoch over ``samples``.
-
-    The rollout buffer is filled once with random images and actions, so only the
-    update is timed: minibatch sampling, ``evaluate_actions``, the losses,
-    backward, gradient clipping and the Adam step, exactly as in ``learn``.
-    """
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.logger import configure
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    dev = resolve_device(device)
-    venv = DummyVecEnv([lambda: ImageSpaceEnv(obs_shape)])
-    model = PPO("CnnPolicy", venv, n_steps=samples, batch_size=batch_size, n_epochs=1, device=dev,
-                seed=seed, verbose=0, policy_kwargs=dict(policy_kwargs))
-    model.set_logger(configure(None, []))
-    buf = model.rollout_buffer
-    buf.reset()
-    rng = np.random.default_rng(seed)
-    buf.observations[:] = rng.integers(0, 256, size=buf.observations.shape, dtype=np.uint8)
-    buf.actions[:] = rng.uniform(-1, 1, size=buf.actions.shape).astype(np.float32)
-    buf.rewards[:] = rng.normal(size=buf.rewards.shape).astype(np.float32)
-    buf.values[:] = rng.normal(size=buf.values.shape).astype(np.float32)
-    buf.log_probs[:] = rng.normal(-1.0, 0.1, size=buf.log_probs.shape).astype(np.float32)
-    buf.episode_starts[:] = 0.0
-    buf.pos, buf.full = buf.buffer_size, True
-    buf.compute_returns_and_advantage(last_values=torch.zeros(1, device=dev), dones=np.zeros(1))
-
-    def fn() -> None:
-        model.train()
-
-    return fn, model
-
-
-# -- the memory worker entry point ---------------------------------------------------------
-
-
-def _update_worker(args: Mapping[str, Any]) -> dict[str, Any]:
-    import torch
-
-    if args.get("threads"):
-        torch.set_num_threads(int(args["threads"]))
-    fn, _ = ppo_update_fn(tuple(args["obs_shape"]), policy_kwargs(args["extractor"], **args.get("speed", {})),
-                          samples=int(args["samples"]), device=args["device"])
-    times = interleaved({"update": fn}, int(args["repeats"]), args["device"], warmup=1)["update"]
-    return {"seconds": times, "threads": torch.get_num_threads(),
-            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY")}
-
-
-def _ppo_worker(args: Mapping[str, Any]) -> dict[str, Any]:
-    import torch
-
-    if args.get("threads"):
-        torch.set_num_threads(int(args["threads"]))
-    kw = dict(args)
-    name, scenario = kw.pop("extractor"), kw.pop("scenario")
-    kw.pop("threads", None)
-    out = ppo_throughput(name, scenario, **kw)
-    out.update(threads=torch.get_num_threads(), omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"))
-    return out
+# -- the memory worker ---------------------------------------------------------
 
 
 # -- what `drivefx bench` measures ------------------------------------------------------
@@ -637,11 +554,12 @@ class WorkerFailed(RuntimeError):
         self.detail = detail
 
 
-def _run_worker(worker: str, args: Mapping[str, Any], env: Mapping[str, str | None] | None,
-                timeout: float) -> dict[str, Any]:
-    """Run a worker of this module in a fresh process; ``env`` values of None unset a variable.
+def run_worker(worker: str, args: Mapping[str, Any], env: Mapping[str, str | None] | None,
+               timeout: float, program: Sequence[str] = ("-m", "drivefx_core.measure.bench")) -> dict[str, Any]:
+    """Run ``worker`` of ``program`` (default: this module's) in a fresh Python process.
 
-    Returns the last JSON line it prints; raises :class:`WorkerFailed` when there is none.
+    ``env`` values of None unset a variable. Returns the last JSON line the worker
+    prints; raises :class:`WorkerFailed` when there is none.
     """
     full_env = dict(os.environ)
     for k, v in dict(env or {}).items():
@@ -651,7 +569,7 @@ def _run_worker(worker: str, args: Mapping[str, Any], env: Mapping[str, str | No
             full_env[k] = v
     full_env.setdefault("SDL_VIDEODRIVER", "offscreen")
     proc = subprocess.run(
-        [sys.executable, "-m", "drivefx_core.measure.bench", worker, json.dumps(args)],
+        [sys.executable, *program, worker, json.dumps(args)],
         capture_output=True, text=True, timeout=timeout, env=full_env,
     )
     for line in reversed(proc.stdout.strip().splitlines()):
@@ -661,48 +579,7 @@ def _run_worker(worker: str, args: Mapping[str, Any], env: Mapping[str, str | No
     raise WorkerFailed(worker, proc.returncode, err)
 
 
-def ppo_in_subprocess(
-    extractor: str,
-    scenario: str = "paper",
-    *,
-    env: Mapping[str, str] | None = None,
-    threads: int | None = None,
-    timeout: float = 1800,
-    **kwargs: Any,
-) -> dict[str, Any]:
-    """:func:`ppo_throughput` in a fresh process with extra ``env`` variables (e.g. ``OMP_WAIT_POLICY``)."""
-    if "device" in kwargs:
-        kwargs["device"] = str(resolve_device(kwargs["device"]))
-    if kwargs.get("speed"):
-        kwargs["speed"] = policy_speed_kwargs(kwargs["speed"]) | {"label": kwargs["speed"].get("label")}
-    args = {"extractor": extractor, "scenario": scenario, "threads": threads, **kwargs}
-    return _run_worker("ppo-worker", args, env, timeout)
-
-
-def update_in_subprocess(
-    extractor: str,
-    obs_shape: Sequence[int],
-    *,
-    samples: int = 128,
-    repeats: int = 2,
-    device: Any = "cpu",
-    speed: Mapping[str, Any] | None = None,
-    threads: int | None = None,
-    env: Mapping[str, str] | None = None,
-    timeout: float = 900,
-) -> dict[str, Any]:
-    """PPO update timing (:func:`ppo_update_fn`) in a fresh process with extra ``env`` variables.
-
-    For settings fixed at process start, such as ``OMP_WAIT_POLICY``, which
-    OpenMP reads once when torch loads it.
-    """
-    args = {"extractor": extractor, "obs_shape": list(obs_shape), "samples": samples, "repeats": repeats,
-            "device": str(resolve_device(device)), "speed": policy_speed_kwargs(speed) if speed else {},
-            "threads": threads}
-    return _run_worker("update-worker", args, env, timeout)
-
-
-WORKERS = {"memory-worker": _memory_worker, "update-worker": _update_worker, "ppo-worker": _ppo_worker}
+WORKERS = {"memory-worker": _memory_worker}
 
 
 def _main(argv: Sequence[str]) -> int:
