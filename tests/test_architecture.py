@@ -21,7 +21,7 @@ PACKAGE = "drivefx_core"
 #: Lowest first. A module belongs to the first layer with a pattern that matches its name.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("drivefx_core.errors", "drivefx_core.version", "drivefx_core.interrupt",
-              "drivefx_core.introspect", "drivefx_core.numbers")),
+              "drivefx_core.introspect", "drivefx_core.numbers", "drivefx_core.memory")),
     ("spec", ("drivefx_core.spec", "drivefx_core.hookspecs")),
     ("registry", ("drivefx_core.registry",)),
     ("options", ("drivefx_core.options",)),
@@ -31,7 +31,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                  "drivefx_core.optim")),
     ("sb3", ("drivefx_core.extractor", "drivefx_core.progress")),
     ("api", ("drivefx_core", "drivefx_core.testing", "drivefx_core.contract_targets")),
-    ("io", ("drivefx_core.config", "drivefx_core.provenance")),
+    ("io", ("drivefx_core.config", "drivefx_core.provenance", "drivefx_core.studylock")),
     ("evaluation", ("drivefx_core.evaluation", "drivefx_core.integrity", "drivefx_core.baselines")),
     ("trial", ("drivefx_core.trial", "drivefx_core.trial.*")),
     ("executors", ("drivefx_core.executors", "drivefx_core.executors.*")),
