@@ -29,7 +29,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from drivefx_core.bench import ppo_in_subprocess  # noqa: E402
+from ratio_helpers import ppo_in_subprocess  # noqa: E402  (benchmarks/ratio_helpers.py, next to this script)
+
 from drivefx_core.config import load_config  # noqa: E402
 
 ARMS = ["sam_msnet", "mobilenet_v3_small", "squeezenet1_1", "resnet18", "nature_cnn"]

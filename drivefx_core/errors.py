@@ -92,6 +92,17 @@ def file_in_the_way(exc: OSError) -> str | None:
     )
 
 
+def first_line(exc: BaseException) -> str:
+    """The first line of an exception's message (``""`` when it has none): for one-line errors."""
+    return (str(exc).strip().splitlines() or [""])[0]
+
+
+def error_line(exc: BaseException) -> str:
+    """``TypeName: first line`` of an exception, or only the type's name when it has no message."""
+    first = first_line(exc)
+    return f"{type(exc).__name__}: {first}" if first else type(exc).__name__
+
+
 def did_you_mean(name: str, choices: Iterable[str], n: int = 3) -> str:
     """Return ``" Did you mean: a, b?"`` for close matches of ``name``, or ``""``."""
     matches = difflib.get_close_matches(name, list(choices), n=n, cutoff=0.5)

@@ -18,6 +18,8 @@ from typing import Any
 
 from drivefx_core.config import EVAL_SEED_FLOOR
 from drivefx_core.errors import ConfigError
+from drivefx_core.numbers import not_positive_int
+from drivefx_core.scenarios import get_scenario, make_env
 
 TERMINAL_REASONS = ("crash", "off_road", "time_limit", "arrived")
 
@@ -125,7 +127,8 @@ def eval_seeds(episodes: int, first_seed: int = EVAL_SEED_FLOOR) -> list[int]:
     return [first_seed + i for i in range(episodes)]
 
 
-def _reason(info: Mapping[str, Any], terminated: bool, truncated: bool) -> str:
+def termination_reason(info: Mapping[str, Any], terminated: bool, truncated: bool) -> str:
+    """Why an episode ended: the env's ``termination_reason``, else crash, time limit or other."""
     reason = info.get("termination_reason")
     if reason:
         return str(reason)
@@ -146,7 +149,7 @@ def run_episode(model: Any, env: Any, seed: int, policy_frequency: float, determ
         obs, reward, terminated, truncated, info = env.step(action)
         total += float(reward)
         steps += 1
-    reason = _reason(info, terminated, truncated)
+    reason = termination_reason(info, terminated, truncated)
     return EpisodeRecord(
         seed=int(seed),
         steps=steps,
@@ -156,6 +159,15 @@ def run_episode(model: Any, env: Any, seed: int, policy_frequency: float, determ
         crashed=bool(info.get("crashed", reason == "crash")),
         off_road=reason == "off_road",
     )
+
+
+def observation_space(config: Any) -> Any:
+    """The observation space of a :class:`~drivefx_core.config.Config`'s scenario and env settings."""
+    env = make_env(config.env.scenario, **env_options(config.env.stack_size, config.env.config))
+    try:
+        return env.observation_space
+    finally:
+        env.close()
 
 
 def env_options(stack_size: int | None = None, config: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -188,12 +200,10 @@ def evaluate(
     :param env_options: ``make_env`` options (``stack_size``, ``config``) the model was trained with.
     :param deterministic: deterministic actions (the default, as in the paper's races).
     """
-    from drivefx_core.scenarios import get_scenario, make_env
-
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
     if seeds is None:
         if int(episodes) < 1:
-            raise ConfigError(f"episodes must be a positive integer, got {episodes!r}.")
+            raise not_positive_int("episodes", episodes)
         seeds = eval_seeds(int(episodes))
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -201,7 +211,7 @@ def evaluate(
     own_env = env is None
     if own_env:
         env = make_env(sc.name, **dict(env_options or {}))
-    freq = _policy_frequency(env, sc)
+    freq = policy_frequency(env, sc)
     try:
         records = [run_episode(model, env, s, freq, deterministic) for s in seeds]
     finally:
@@ -216,7 +226,7 @@ def evaluate(
     )
 
 
-def _policy_frequency(env: Any, scenario: Any) -> float:
+def policy_frequency(env: Any, scenario: Any) -> float:
     """Steps per second: the env's own config if it has one (overrides apply), else the scenario's."""
     try:
         cfg = env.unwrapped.config

@@ -1,4 +1,4 @@
-"""``drivefx bench`` and drivefx_core.bench: every number is measured and well-formed.
+"""``drivefx bench`` and drivefx_core.measure.bench: every number is measured and well-formed.
 
 Tiny budgets throughout; no speed is asserted, only that measurements are
 positive, complete and that bad input is refused before anything runs.
@@ -11,9 +11,11 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from drivefx_core import bench, policy_kwargs
+from benchmarks.ratio_helpers import ppo_update_fn
+from drivefx_core import policy_kwargs
 from drivefx_core.cli.main import cli
 from drivefx_core.errors import UnknownExtractorError
+from drivefx_core.measure import bench
 
 
 @pytest.fixture(autouse=True)
@@ -64,7 +66,7 @@ def test_ppo_throughput_and_update_timing():
     r = bench.ppo_throughput("nature_cnn", "paper", rollout=16, n_epochs=1, device="cpu")
     assert r["timed_steps"] == 16 and r["steps_per_s"] > 0
     assert 0 < r["rollout_seconds"] < r["seconds"]
-    fn, model = bench.ppo_update_fn((1, 64, 64), policy_kwargs("nature_cnn"), samples=64, device="cpu")
+    fn, model = ppo_update_fn((1, 64, 64), policy_kwargs("nature_cnn"), samples=64, device="cpu")
     fn()
     fn()
     assert model._n_updates == 2

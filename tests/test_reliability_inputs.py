@@ -185,8 +185,8 @@ def test_bad_weight_files_are_found_at_planning(tmp_path, kind):
 _HOLD_LOCK = """
 import sys, time
 from pathlib import Path
-from drivefx_core.study import _study_lock
-with _study_lock(Path(sys.argv[1])):
+from drivefx_core.study import study_lock
+with study_lock(Path(sys.argv[1])):
     print("held", flush=True)
     time.sleep(120)
 """

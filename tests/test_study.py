@@ -386,8 +386,8 @@ def test_another_live_process_holds_the_study(tmp_path):
     write_study_record(plan_study(["nature_cnn"], steps=64, seeds=1, out=out, overrides=_overrides()))
     # a drivefx process holding the study's lock (as a running compare does); a live Python
     # that is not drivefx does not lock it (tests/test_reliability_inputs.py)
-    hold = ("import sys, time; from pathlib import Path; from drivefx_core.study import _study_lock\n"
-            "with _study_lock(Path(sys.argv[1])):\n    print('held', flush=True); time.sleep(60)")
+    hold = ("import sys, time; from pathlib import Path; from drivefx_core.study import study_lock\n"
+            "with study_lock(Path(sys.argv[1])):\n    print('held', flush=True); time.sleep(60)")
     sleeper = subprocess.Popen([sys.executable, "-c", hold, str(out)], stdout=subprocess.PIPE, text=True)
     try:
         assert sleeper.stdout.readline().strip() == "held"
