@@ -63,7 +63,7 @@ from drivefx_core.study.summary import (
     summarize,
     t95,
 )
-from drivefx_core.study.validate import validate_extractor
+from drivefx_core.study.validate import check_memory, check_model_memory, validate_extractor
 
 __all__ = [
     "LOCK_FILE",
@@ -98,6 +98,8 @@ __all__ = [
     "summarize",
     "t95",
     "train",
+    "check_memory",
+    "check_model_memory",
     "validate_extractor",
     "write_study_record",
 ]
