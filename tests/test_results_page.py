@@ -15,7 +15,14 @@ from pathlib import Path
 import pytest
 
 from drivefx_core.report import build_report
-from drivefx_core.report.results_page import BLOCKS, render_blocks, stale_blocks, update_page
+from drivefx_core.report.results_page import (
+    BLOCKS,
+    _ci,
+    _separable,
+    render_blocks,
+    stale_blocks,
+    update_page,
+)
 from tests.tiny_studies import EXTRACTORS, REPS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,10 +40,10 @@ def test_every_block_is_computed_from_the_study_files(reported):
     blocks = render_blocks(reported)
     assert set(blocks) == set(BLOCKS)
     rep = json.loads((reported / "report" / "report.json").read_text())
-    for arm in EXTRACTORS:  # the ranking shows each arm's IQM survival exactly as report.json has it
+    for arm in EXTRACTORS:  # each arm's IQM survival exactly as report.json has it; 2 seeds: no interval
         iqm = rep["metrics"]["survival_s"]["arms"][arm]["iqm"]
-        lo, hi = iqm["ci95"]
-        assert f"`{arm}` | 2 | {iqm['value']:,.2f} [{lo:,.2f}, {hi:,.2f}]" in blocks["ranking"]
+        assert iqm["ci95"] is not None  # rliable gives one from 2 seeds; the page, like summary.md, does not
+        assert f"`{arm}` | 2 | {iqm['value']:,.2f} (too few seeds for a CI)" in blocks["ranking"]
     assert "untrained nature_cnn" in blocks["baselines"] and "lane keeper" in blocks["baselines"]
     assert "`sam_msnet` vs `nature_cnn`" in blocks["improvement"]
     assert "`nature_cnn` vs `sam_msnet`" in blocks["power"]
@@ -45,6 +52,15 @@ def test_every_block_is_computed_from_the_study_files(reported):
     for c in matrix["conditions"]:
         assert f"`{c['id']}`" in blocks["robustness"]
     assert "Mean drop over every perturbation at level 3" in blocks["robustness"]
+
+
+def test_intervals_from_three_seeds_on():
+    est = {"value": 11.4, "ci95": [10.56, 12.24]}
+    assert _ci(est, n=3) == "11.40 [10.56, 12.24]"
+    assert _ci(est, n=2) == _ci({"value": 11.4, "ci95": None}) == "11.40 (too few seeds for a CI)"
+    assert _separable([0.6, 0.9], "a", "b", 3) == "yes: a better"
+    assert _separable([0.6, 0.9], "a", "b", 2) == "too few seeds"
+    assert _separable([0.1, 0.6], "a", "b", 5) == "not separable"
 
 
 def test_update_then_check_and_a_hand_edit_is_caught(reported, tmp_path):

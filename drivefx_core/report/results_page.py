@@ -83,12 +83,15 @@ def _num(x: Any, digits: int = 2) -> str:
     return f"{float(x):,.{digits}f}"
 
 
-def _ci(est: Mapping[str, Any] | None, digits: int = 2) -> str:
-    """``value [low, high]``, or the value and why there is no interval."""
+MIN_SEEDS_FOR_CI = 3  # as summary.md (drivefx_core.study seed_interval): 2 seeds give no honest interval
+
+
+def _ci(est: Mapping[str, Any] | None, digits: int = 2, n: int | None = None) -> str:
+    """``value [low, high]``, or the value and why there is no interval (also: ``n`` under 3 seeds)."""
     if not est:
         return "n/a"
     ci = est.get("ci95")
-    if not ci:
+    if not ci or (n is not None and n < MIN_SEEDS_FOR_CI):
         return f"{_num(est.get('value'), digits)} (too few seeds for a CI)"
     return f"{_num(est['value'], digits)} [{_num(ci[0], digits)}, {_num(ci[1], digits)}]"
 
@@ -103,9 +106,9 @@ def _table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _separable(ci: Sequence[float] | None, x: str, y: str) -> str:
-    """Read a P(X > Y) interval: which arm is better, or not separable."""
-    if not ci:
+def _separable(ci: Sequence[float] | None, x: str, y: str, n: int | None = None) -> str:
+    """Read a P(X > Y) interval: which arm is better, or not separable (``n``: the fewer seeds)."""
+    if not ci or (n is not None and n < MIN_SEEDS_FOR_CI):
         return "too few seeds"
     if ci[0] > 0.5:
         return f"yes: {x} better"
@@ -194,8 +197,9 @@ def block_ranking(files: StudyFiles) -> str:
         vs = imp.get(arm, {}).get("survival_s", {})
         diff = {"value": vs.get("difference"), "ci95": vs.get("ci95")} if vs else None
         train = _train_seconds(files, arm)
-        rows.append([rank, f"`{arm}`", surv["n_seeds"], _ci(surv["iqm"]), _ci(ret["iqm"], 1),
-                     f"x{_num(vs.get('ratio'))}" if vs else "n/a", _ci(diff) if diff else "n/a",
+        n = surv["n_seeds"]
+        rows.append([rank, f"`{arm}`", n, _ci(surv["iqm"], n=n), _ci(ret["iqm"], 1, n=n),
+                     f"x{_num(vs.get('ratio'))}" if vs else "n/a", _ci(diff, n=vs.get("n")) if diff else "n/a",
                      _num(sum(train) / len(train) / 60, 1) if train else "n/a"])
     return _table(["rank", "arm", "seeds", "survival s, IQM [95% CI]", "return, IQM [95% CI]",
                    "survival vs untrained", "trained - untrained, s [95% CI]", "train min per trial"], rows)
@@ -209,7 +213,8 @@ def block_baselines(files: StudyFiles) -> str:
         if m["survival_s"]["n_seeds"] == 1:  # the lane keeper is deterministic: one run, no interval
             surv, ret = _num(m["survival_s"]["mean"]["value"]), _num(m["return"]["mean"]["value"], 1)
         else:
-            surv, ret = _ci(m["survival_s"]["mean"]), _ci(m["return"]["mean"], 1)
+            n = m["survival_s"]["n_seeds"]
+            surv, ret = _ci(m["survival_s"]["mean"], n=n), _ci(m["return"]["mean"], 1, n=n)
         rows.append([b["label"], m["survival_s"]["n_seeds"], surv, ret])
     return _table(["baseline", "seeds", "survival s, mean [95% CI]", "return, mean [95% CI]"], rows)
 
@@ -221,12 +226,18 @@ def block_improvement(files: StudyFiles, focus: str = FOCUS) -> str:
         for p in files.report["metrics"][metric]["probability_of_improvement"]:
             if p["x"] != focus:
                 continue
+            n = _pair_seeds(files, metric, p["x"], p["y"])
             rows.append([METRIC_NAMES[metric], f"`{focus}` vs `{p['y']}`",
-                         _ci({"value": p["p_x_better"], "ci95": p["ci95"]}),
-                         _separable(p["ci95"], p["x"], p["y"])])
+                         _ci({"value": p["p_x_better"], "ci95": p["ci95"]}, n=n),
+                         _separable(p["ci95"], p["x"], p["y"], n)])
     if not rows:
         return f"(`{focus}` is not an arm of this study.)\n"
     return _table(["metric", "pair", f"P({focus} better) [95% CI]", "separable at 95%?"], rows)
+
+
+def _pair_seeds(files: StudyFiles, metric: str, x: str, y: str) -> int:
+    """The fewer finished seeds of two arms."""
+    return min(files.arm_stats(metric, x)["n_seeds"], files.arm_stats(metric, y)["n_seeds"])
 
 
 def _needed(p: Mapping[str, Any], stat: str, grid: Sequence[int]) -> str:
@@ -269,14 +280,15 @@ def block_verdict(files: StudyFiles, focus: str = FOCUS) -> str:
     if vs:
         ratio = vs.get("ratio")
         lines.append(f"- **Learning.** The best arm by IQM survival, `{best}`, survives x{_num(ratio)} as long "
-                     f"as its untrained network (paired difference {_ci({'value': vs.get('difference'), 'ci95': vs.get('ci95')})} s); "
+                     f"as its untrained network (paired difference {_ci({'value': vs.get('difference'), 'ci95': vs.get('ci95')}, n=vs.get('n'))} s); "
                      + ("the study's target of x3 is met." if ratio is not None and ratio >= 3
                         else "below the study's target of x3."))
     if focus in scored:
         for metric in METRIC_NAMES:
             rank = _ranked(files, metric).index(focus) + 1
             pairs = [p for p in files.report["metrics"][metric]["probability_of_improvement"] if p["x"] == focus]
-            readings = {p["y"]: _separable(p["ci95"], p["x"], p["y"]) for p in pairs}
+            readings = {p["y"]: _separable(p["ci95"], p["x"], p["y"], _pair_seeds(files, metric, p["x"], p["y"]))
+                        for p in pairs}
             better = [y for y, r in readings.items() if r.startswith(f"yes: {focus}")]
             worse = [y for y, r in readings.items() if r.startswith("yes:") and not r.startswith(f"yes: {focus}")]
             unsep = [y for y, r in readings.items() if r == "not separable"]
@@ -323,9 +335,9 @@ def block_robustness(files: StudyFiles, metric: str = "survival_s") -> str:
             if r is None:
                 line.append("n/a")
             elif cid == "in_distribution":
-                line.append(_ci({"value": r["iqm"], "ci95": _pair(r, "iqm")}))
+                line.append(_ci({"value": r["iqm"], "ci95": _pair(r, "iqm")}, n=r["seeds"]))
             else:
-                line.append(_ci({"value": r["drop_iqm"], "ci95": _pair(r, "drop")}))
+                line.append(_ci({"value": r["drop_iqm"], "ci95": _pair(r, "drop")}, n=r["seeds"]))
         out_rows.append(line)
     table = _table(["condition (in-distribution: IQM; others: drop vs in-distribution, s)"]
                    + [f"`{a}`" for a in arms], out_rows)
@@ -345,7 +357,7 @@ def block_robustness(files: StudyFiles, metric: str = "survival_s") -> str:
     if mean_drop:
         stats = aggregate(mean_drop, reps=int(mx.get("reps", 2000)))
         order = sorted(mean_drop, key=lambda a: stats[a].estimates["iqm"].value)
-        summary_rows = [[f"`{a}`", _ci(_estimate(stats[a].estimates["iqm"]))] for a in order]
+        summary_rows = [[f"`{a}`", _ci(_estimate(stats[a].estimates["iqm"]), n=len(mean_drop[a]))] for a in order]
         summary = ("\nMean drop over every perturbation at level " f"{top}, per seed, then IQM over seeds "
                    "[95% CI] (smaller degrades less):\n\n"
                    + _table(["arm", f"mean drop at level {top}, s"], summary_rows))
