@@ -153,7 +153,8 @@ def test_killed_worker_is_retried_and_the_trial_resumes(cluster, tmp_path):
     killed: dict = {}
 
     def killer():
-        deadline = time.time() + 150
+        # until the victim trains with a checkpoint: under load Ray may start it minutes late
+        deadline = time.time() + 800
         while time.time() < deadline and not killed:
             status = read_progress(victim)
             if status["state"] == "running" and status["pid"] and checkpoints(victim):
@@ -199,7 +200,8 @@ def test_a_worker_lost_more_than_max_retries_is_failed_then_a_rerun_resumes(clus
     killed: list = []
 
     def killer():
-        deadline = time.time() + 150
+        # until the victim trains with a checkpoint: under load Ray may start it minutes late
+        deadline = time.time() + 800
         while time.time() < deadline:
             status = read_progress(trial)
             if status["state"] == "running" and status["pid"] and checkpoints(trial):
