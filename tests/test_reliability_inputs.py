@@ -21,7 +21,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from click.testing import CliRunner
+
+from tests.tiny_studies import invoke_cli, set_args
 
 TINY = [
     "ppo.n_steps=64",
@@ -36,14 +37,7 @@ TINY = [
 ]
 
 
-def _sets(sets) -> list[str]:
-    return [a for s in sets for a in ("--set", s)]
-
-
-def _invoke(*args: str):
-    from drivefx_core.cli.main import cli
-
-    return CliRunner().invoke(cli, list(args))
+_sets, _invoke = set_args, invoke_cli  # tests/tiny_studies.py
 
 
 def _one_line_error(res, *needles: str) -> str:

@@ -13,10 +13,10 @@ from __future__ import annotations
 import time
 
 import pytest
-from click.testing import CliRunner
 
 from drivefx_core import memory
 from drivefx_core.errors import ConfigError
+from tests.tiny_studies import invoke_cli, set_args
 
 GiB = 1 << 30
 TINY = [
@@ -31,14 +31,7 @@ TINY = [
 ]
 
 
-def _sets(sets) -> list[str]:
-    return [a for s in sets for a in ("--set", s)]
-
-
-def _invoke(*args: str):
-    from drivefx_core.cli.main import cli
-
-    return CliRunner().invoke(cli, list(args))
+_sets, _invoke = set_args, invoke_cli  # tests/tiny_studies.py
 
 
 def _refused(res, *needles: str) -> str:

@@ -30,6 +30,20 @@ REPS = 200
 N_CONDITIONS = 1 + 2 + 3 * len(P.PERTURBATIONS)  # in-distribution, highway, merge, 10 x 3 levels
 
 
+def set_args(sets) -> list[str]:
+    """``--set`` options for the CLI, one pair per ``KEY=VALUE``."""
+    return [a for s in sets for a in ("--set", s)]
+
+
+def invoke_cli(*args: str):
+    """Run ``drivefx ARGS`` in this process (click's runner); returns its result."""
+    from click.testing import CliRunner
+
+    from drivefx_core.cli.main import cli
+
+    return CliRunner().invoke(cli, list(args))
+
+
 def overrides() -> dict:
     """``SETS`` as the overrides mapping of ``compare``."""
     return {k: parse_value(v) for k, _, v in (s.partition("=") for s in SETS)}
