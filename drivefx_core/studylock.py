@@ -24,13 +24,19 @@ except ImportError:  # Windows: no flock; the pid checks decide
     fcntl = None  # type: ignore[assignment]
 
 
-def hold(path: Path) -> int | None:
-    """Take ``path``'s flock for this process (an open descriptor to keep; ``None``: no flock here)."""
+def _open(path: Path) -> int | None:
+    """A read-only descriptor of ``path`` to flock, or ``None`` (no flock here, or unreadable)."""
     if fcntl is None:
         return None
     try:
-        fd = os.open(path, os.O_RDONLY)
+        return os.open(path, os.O_RDONLY)
     except OSError:
+        return None
+
+
+def hold(path: Path) -> int | None:
+    """Take ``path``'s flock for this process (an open descriptor to keep; ``None``: no flock here)."""
+    if (fd := _open(path)) is None:
         return None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -48,11 +54,7 @@ def release(fd: int | None) -> None:
 
 def is_held(path: Path) -> bool | None:
     """Whether some live process holds ``path``'s flock (``None``: cannot tell here)."""
-    if fcntl is None:
-        return None
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
+    if (fd := _open(path)) is None:
         return None
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
