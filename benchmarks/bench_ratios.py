@@ -28,7 +28,10 @@ noisy machine only such ratios mean anything. Sections:
 (d) end to end: ``PPO.learn`` steps/s of the paper's compare (its four
     extractors) with SB3 defaults (1 env, fp32) against the speed options and
     ``SubprocVecEnv`` with one env per core (plus ``OMP_WAIT_POLICY=PASSIVE``
-    with ``--omp-passive``), each run in a fresh process, alternated.
+    with ``--omp-passive``), each run in a fresh process, alternated. The
+    drivefx side reuses freed memory as a trial does (``train.allocator="keep"``,
+    :mod:`drivefx_core.allocator`); SB3's side keeps glibc's behaviour. So do the
+    fresh-process rows of (b) (``--sub-repeats``).
 (e) threads: PPO update (fp32) with torch's default threads against 1 thread
     and against ``OMP_WAIT_POLICY=PASSIVE``, each in a fresh process (OpenMP
     reads the policy once, when torch loads it), processes alternated.
@@ -218,7 +221,8 @@ def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, reca
                     log(f"(b) PPO update {name} fresh process {k} rep {r + 1}/{sub_repeats}")
                     res = ratio_helpers.update_in_subprocess(
                         name, obs_shape, samples=samples, repeats=2, device=device,
-                        speed=s if k == "all" else None, env=FAST_ENV if k == "all" else DEFAULT_ENV)
+                        speed=s if k == "all" else None, env=FAST_ENV if k == "all" else DEFAULT_ENV,
+                        allocator="keep" if k == "all" else "system")
                     sub[k].append(med(res["seconds"]))
             row["fresh_process_seconds"] = sub
             row["defaults_obs_per_s"] = round(samples / med(sub["defaults"]), 2)
@@ -309,7 +313,7 @@ def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str,
                                                   device=device, env=DEFAULT_ENV)
                 else:
                     out = ratio_helpers.ppo_in_subprocess(name, "paper", n_envs=n_envs_fast, rollout=rollout,
-                                                  device=device, speed=s,
+                                                  device=device, speed=s, allocator="keep",
                                                   env=FAST_ENV if passive else DEFAULT_ENV)
                 runs[which].append(out)
         cells = {}

@@ -20,6 +20,7 @@ import gymnasium as gym
 import numpy as np
 
 from drivefx_core import policy_kwargs
+from drivefx_core.allocator import apply_allocator
 from drivefx_core.measure.bench import TRAIN_BATCH, ppo_throughput, run_worker
 from drivefx_core.model.extractor import image_space
 from drivefx_core.options import PAPER_OBS_SHAPE
@@ -95,6 +96,7 @@ def _update_worker(args: Mapping[str, Any]) -> dict[str, Any]:
 
     if args.get("threads"):
         torch.set_num_threads(int(args["threads"]))
+    apply_allocator(args.get("allocator", "system"))
     fn, _ = ppo_update_fn(tuple(args["obs_shape"]), policy_kwargs(args["extractor"], **args.get("speed", {})),
                           samples=int(args["samples"]), device=args["device"])
     times = interleaved({"update": fn}, int(args["repeats"]), args["device"], warmup=1)["update"]
@@ -110,6 +112,7 @@ def _ppo_worker(args: Mapping[str, Any]) -> dict[str, Any]:
     kw = dict(args)
     name, scenario = kw.pop("extractor"), kw.pop("scenario")
     kw.pop("threads", None)
+    apply_allocator(kw.pop("allocator", "system"))
     out = ppo_throughput(name, scenario, **kw)
     out.update(threads=torch.get_num_threads(), omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"))
     return out
@@ -124,7 +127,11 @@ def ppo_in_subprocess(
     timeout: float = 1800,
     **kwargs: Any,
 ) -> dict[str, Any]:
-    """:func:`ppo_throughput` in a fresh process with extra ``env`` variables (e.g. ``OMP_WAIT_POLICY``)."""
+    """:func:`ppo_throughput` in a fresh process with extra ``env`` variables (e.g. ``OMP_WAIT_POLICY``).
+
+    ``allocator="keep"`` in ``kwargs`` gives the process drivefx's ``train.allocator``
+    default (:mod:`drivefx_core.allocator`); without it the process keeps glibc's own.
+    """
     if "device" in kwargs:
         kwargs["device"] = str(resolve_device(kwargs["device"]))
     if kwargs.get("speed"):
@@ -144,6 +151,7 @@ def update_in_subprocess(
     threads: int | None = None,
     env: Mapping[str, str] | None = None,
     timeout: float = 900,
+    allocator: str = "system",
 ) -> dict[str, Any]:
     """PPO update timing (:func:`ppo_update_fn`) in a fresh process with extra ``env`` variables.
 
@@ -152,7 +160,7 @@ def update_in_subprocess(
     """
     args = {"extractor": extractor, "obs_shape": list(obs_shape), "samples": samples, "repeats": repeats,
             "device": str(resolve_device(device)), "speed": policy_speed_kwargs(speed) if speed else {},
-            "threads": threads}
+            "threads": threads, "allocator": allocator}
     return run_worker("update-worker", args, env, timeout, PROGRAM)
 
 

@@ -24,6 +24,7 @@ from typing import Any
 
 import yaml
 
+from drivefx_core.allocator import DEFAULT_ALLOCATOR, check_allocator
 from drivefx_core.errors import ConfigError, did_you_mean, first_line
 from drivefx_core.options import CONFIG_OPTIONS, DEFAULT_HEAD, OPTIONS
 
@@ -110,6 +111,7 @@ class TrainConfig:
     keep_checkpoints: int = 2
     progress: bool = True  # rich progress bar (only on a terminal)
     torch_threads: int = 0  # 0 = torch's default
+    allocator: str = DEFAULT_ALLOCATOR  # "keep": reuse freed memory (drivefx_core.allocator)
 
 
 @dataclass
@@ -143,7 +145,7 @@ ALL_SECTIONS = (*SECTIONS, "extractors")
 
 # Keys that change nothing a trial computes: left out of fingerprints.
 COSMETIC_KEYS = {
-    "train": ("checkpoint_freq", "keep_checkpoints", "progress", "torch_threads"),
+    "train": ("checkpoint_freq", "keep_checkpoints", "progress", "torch_threads", "allocator"),
 }
 
 # PPO keywords drivefx sets itself, with where the user sets them instead.
@@ -438,6 +440,7 @@ _CONVERTERS: dict[str, dict[str, Any]] = {
         "keep_checkpoints": _as_int,
         "progress": _as_bool,
         "torch_threads": _as_int,
+        "allocator": _as_str,
     },
     "eval": {
         "episodes": _as_int,
@@ -485,6 +488,7 @@ def _check_ranges(c: Config) -> None:
     _check(t.checkpoint_freq >= 0, "train.checkpoint_freq", ">= 0 (0 = no checkpoints)", t.checkpoint_freq)
     _check(t.keep_checkpoints >= 1, "train.keep_checkpoints", ">= 1", t.keep_checkpoints)
     _check(t.torch_threads >= 0, "train.torch_threads", ">= 0 (0 = torch default)", t.torch_threads)
+    check_allocator(t.allocator)
     _check(e.episodes >= 1, "eval.episodes", ">= 1", e.episodes)
     _check(e.freq >= 0, "eval.freq", ">= 0 (0 = no periodic evaluation)", e.freq)
     _check(e.periodic_episodes >= 1, "eval.periodic_episodes", ">= 1", e.periodic_episodes)

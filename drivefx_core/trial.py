@@ -39,6 +39,7 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
+from drivefx_core.allocator import apply_allocator
 from drivefx_core.baselines import UNTRAINED_FILE, evaluate_untrained  # noqa: F401  (a trial file)
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, check_device, fingerprint_settings
 from drivefx_core.errors import (
@@ -673,6 +674,8 @@ class _TrialRun:
             import torch
 
             torch.set_num_threads(cfg.train.torch_threads)
+        # before the model's first allocation, so every activation map is reused
+        apply_allocator(cfg.train.allocator)
 
     def reload_trained(self) -> tuple[Any, float]:
         """Killed while evaluating, or evaluation.json damaged: the final model is there."""

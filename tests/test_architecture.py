@@ -21,7 +21,8 @@ PACKAGE = "drivefx_core"
 #: Lowest first. A module belongs to the first layer with a pattern that matches its name.
 LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("base", ("drivefx_core.errors", "drivefx_core.version", "drivefx_core.interrupt",
-              "drivefx_core.introspect", "drivefx_core.numbers", "drivefx_core.memory")),
+              "drivefx_core.introspect", "drivefx_core.numbers", "drivefx_core.memory",
+              "drivefx_core.allocator")),
     ("spec", ("drivefx_core.spec", "drivefx_core.hookspecs")),
     ("registry", ("drivefx_core.registry",)),
     ("options", ("drivefx_core.options",)),

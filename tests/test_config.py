@@ -195,7 +195,8 @@ def test_resolve_rollout_shrinks_n_steps_and_batch_size():
 
 def test_fingerprint_ignores_cosmetic_keys_only():
     base = fingerprint(fingerprint_settings(load_config()))
-    cosmetic = load_config(sets=["train.progress=false", "train.checkpoint_freq=5", "train.torch_threads=1"])
+    cosmetic = load_config(sets=["train.progress=false", "train.checkpoint_freq=5", "train.torch_threads=1",
+                                 "train.allocator=system"])
     assert fingerprint(fingerprint_settings(cosmetic)) == base
     assert fingerprint(fingerprint_settings(load_config(sets=["ppo.gamma=0.9"]))) != base
     assert fingerprint(fingerprint_settings(load_config(sets=["eval.episodes=3"]))) != base
