@@ -35,6 +35,9 @@ noisy machine only such ratios mean anything. Sections:
 (e) threads: PPO update (fp32) with torch's default threads against 1 thread
     and against ``OMP_WAIT_POLICY=PASSIVE``, each in a fresh process (OpenMP
     reads the policy once, when torch loads it), processes alternated.
+(f) allocator: the speed options' PPO update of each extractor of (b) with
+    glibc's own allocator against ``train.allocator="keep"`` (freed memory
+    reused, :mod:`drivefx_core.allocator`), fresh processes alternated.
 
 Runs unchanged on CUDA (``--device auto`` picks it). Prints a table and writes
 JSON (every repetition's seconds) and a Markdown copy of the table; the table
@@ -368,6 +371,33 @@ def thread_settings(names, obs_shape, samples: int, repeats: int, device: str) -
     return rows
 
 
+# -- (f) allocator ----------------------------------------------------------------------------
+
+
+def allocator_ratios(names, obs_shape, samples: int, repeats: int, device: str) -> list[dict[str, Any]]:
+    """The speed options' PPO update with glibc's allocator against ``train.allocator="keep"``.
+
+    Fresh processes alternated (the allocator setting is process-wide and holds
+    until exit); each side runs the same extractor with the same "auto" decision.
+    """
+    rows = []
+    for i, name in enumerate(names):
+        s = resolve_speed(name, obs_shape, "auto", "auto", device, fused_adam="auto")  # cached by (b)
+        times: dict[str, list[float]] = {"system": [], "keep": []}
+        for r in range(repeats):
+            for k in (("system", "keep") if (i + r) % 2 == 0 else ("keep", "system")):
+                log(f"(f) {name} {s['label']} allocator {k} rep {r + 1}/{repeats}")
+                res = ratio_helpers.update_in_subprocess(name, obs_shape, samples=samples, repeats=2,
+                                                         device=device, speed=s, allocator=k)
+                times[k].append(med(res["seconds"]))
+        rows.append({"extractor": name, "settings": s["label"], "samples": samples, "seconds": times,
+                     "system_obs_per_s": round(samples / med(times["system"]), 2),
+                     "keep_obs_per_s": round(samples / med(times["keep"]), 2),
+                     "ratio": round(med(times["system"]) / med(times["keep"]), 3),
+                     "ratio_best": round(min(times["system"]) / min(times["keep"]), 3)})
+    return rows
+
+
 # -- report ------------------------------------------------------------------------------------
 
 
@@ -454,11 +484,15 @@ def rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
             t.add_row("(d)", f"PPO.learn {r['extractor']}: 1 env fp32 vs {r['speed']['n_envs']} envs "
                       f"{r['settings']}{extra}, steps/s", f"{r['defaults']['steps_per_s']:.2f}",
                       f"{r['speed']['steps_per_s']:.2f}", x(r["ratio"]),
-                      x(r["ratio_best"]) if "ratio_best" in r else "(1 run each)", "", "")
+                      x(r["ratio_best"]) if "ratio_best" in r else "(1 run each)", ">= 3x", met(r["ratio"] >= 3))
         t.add_row("(d)", "paper compare, 4 extractors (sum of steps / sum of seconds), steps/s",
                   f"{d['compare_steps_per_s']['defaults']:.2f}", f"{d['compare_steps_per_s']['speed']:.2f}",
                   x(d["ratio"]), x(d["ratio_best"]) if "ratio_best" in d else "", ">= 2x",
                   met(d["ratio"] >= 2))
+    for r in result.get("allocator", []):
+        t.add_row("(f)", f"PPO update {r['extractor']} {r['settings']}: glibc's allocator vs keep, obs/s",
+                  f"{r['system_obs_per_s']:.1f}", f"{r['keep_obs_per_s']:.1f}", x(r["ratio"]),
+                  x(r.get("ratio_best")), "-", "")
     for r in result.get("threads", []):
         for k in ("1 thread", "OMP_WAIT_POLICY=PASSIVE"):
             t.add_row("(e)", f"PPO update {r['extractor']} fp32, torch defaults vs {k}, obs/s",
@@ -475,7 +509,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--use-cache", action="store_true",
                    help="reuse cached 'auto' decisions instead of calibrating again in this run")
     p.add_argument("--compile", action="store_true", help="also time the speed options + torch.compile in (b)")
-    p.add_argument("--sections", default="abcde", help="which sections to run (default abcde)")
+    p.add_argument("--sections", default="abcdef", help="which sections to run (default abcdef)")
     p.add_argument("--extractors", default=",".join(SPEED_EXTRACTORS), help="extractors of section (b)")
     p.add_argument("--in-process", action="store_true",
                    help="time every extractor of (b) in this process (default: one fresh process each)")
@@ -534,6 +568,9 @@ def main(argv: list[str] | None = None) -> int:
     if "d" in args.sections:
         result["end_to_end"] = end_to_end(PAPER_EXTRACTORS, obs_shape, 32 if args.quick else 64, cores, device,
                                           args.omp_passive)
+    if "f" in args.sections:
+        result["allocator"] = allocator_ratios(args.extractors.split(","), obs_shape, samples, max(2, repeats - 1),
+                                               device)
     if "e" in args.sections:
         result["threads"] = thread_settings(("nature_cnn", "squeezenet1_1"), obs_shape, samples, repeats, device)
     result["seconds"] = round(time.perf_counter() - t0, 1)

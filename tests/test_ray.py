@@ -41,17 +41,26 @@ from drivefx_core.trial import checkpoints
 pytestmark = pytest.mark.slow  # trains PPO for real
 
 STEPS = 128
+RAY_NICENESS = "RAY_worker_niceness"  # Ray's own spelling
 
 
 @pytest.fixture(scope="module")
 def cluster():
     """A real local Ray cluster for the module (the tests without Ray need none)."""
     ray = pytest.importorskip("ray")
+    # at drivefx's own priority, as RayExecutor starts a local cluster: Ray's default nice 15
+    # leaves these trials almost no CPU on a busy machine
+    previous = os.environ.get(RAY_NICENESS)
+    os.environ[RAY_NICENESS] = "0"
     ray.init(num_cpus=2, include_dashboard=False, logging_level="warning")
     try:
         yield ray
     finally:
         ray.shutdown()
+        if previous is None:
+            os.environ.pop(RAY_NICENESS, None)
+        else:
+            os.environ[RAY_NICENESS] = previous
 
 
 def _cli():
