@@ -18,7 +18,7 @@ study would, from the cache when there is one). Each op is then one of:
   input's size written once, time = self time, so achieved GB/s per op kind.
 
 What the CPU sustains is measured in the same process with the same threads:
-a 1024x1024x1024 ``torch.mm`` in fp32 and in bf16 (GFLOP/s), ``copy_`` of 64 MB
+square ``torch.mm`` of 1024, 2048 and 4096 in fp32 and in bf16 (the best, GFLOP/s), ``copy_`` of 64 MB
 into an existing tensor (GB/s, read + write) and the same into freshly
 allocated memory (what glibc's default allocator gives a new activation map).
 
@@ -49,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 EXTRACTORS = ["sam_msnet", "mobilenet_v3_small", "squeezenet1_1", "resnet18", "nature_cnn"]
 CONV_FWD, CONV_BWD, LINEAR = "aten::convolution", "aten::convolution_backward", ("aten::addmm", "aten::mm")
+GEMM_SIZES = (1024, 2048, 4096)
 BYTES = {"float": 4, "c10::BFloat16": 2, "c10::Half": 2, "double": 8, "unsigned char": 1, "long int": 8,
          "int": 4, "bool": 1, "float32": 4, "bfloat16": 2}
 
@@ -70,11 +71,13 @@ def sustained() -> dict[str, float]:
     """GEMM GFLOP/s (fp32, bf16) and copy GB/s (into existing memory, into fresh memory)."""
     import torch
 
-    n = 1024
     out: dict[str, float] = {}
     for name, dtype in (("gemm_fp32_gflops", torch.float32), ("gemm_bf16_gflops", torch.bfloat16)):
-        a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
-        out[name] = round(2 * n**3 / _best_seconds(lambda a=a, b=b: torch.mm(a, b)) / 1e9, 1)
+        best = 0.0
+        for n in GEMM_SIZES:  # the best of several sizes: AMX's bf16 needs large ones to reach its peak
+            a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+            best = max(best, 2 * n**3 / _best_seconds(lambda a=a, b=b: torch.mm(a, b), 3) / 1e9)
+        out[name] = round(best, 1)
     x = torch.randn(16_000_000)
     y = torch.empty_like(x)
     out["copy_gbs"] = round(2 * x.numel() * 4 / _best_seconds(lambda: y.copy_(x)) / 1e9, 2)
@@ -208,7 +211,7 @@ def markdown(result: dict[str, Any]) -> str:
     lines = [f"# Roofline of the PPO update (one epoch of {result['samples']} samples, batch 64, 150x150)", "",
              f"`{result['command']}`, {result['started']}, {result['threads']} torch threads, load average "
              f"{result['load_average_start'][0]:.2f} -> {result['load_average_end'][0]:.2f}.", "",
-             "Sustained (best of 5, same process): GEMM 1024^3 fp32 / bf16 GFLOP/s, copy_ of 64 MB into existing "
+             "Sustained (same process): the best square GEMM of 1024, 2048, 4096, fp32 / bf16 GFLOP/s, copy_ of 64 MB into existing "
              "/ fresh memory GB/s:", ""]
     lines += ["| extractor | GEMM fp32 | GEMM bf16 | copy | copy (fresh memory) |", "|---|---:|---:|---:|---:|"]
     for r in result["rows"]:
