@@ -14,7 +14,9 @@ in this process, one after another:
   ``no_grad``, actions to numpy); ``collect``, SB3's real
   ``collect_rollouts`` of ``--steps`` vectorised steps with ``SubprocVecEnv``;
   and ``rest`` = collect - subproc - forward per step (buffer add, callbacks,
-  bookkeeping).
+  bookkeeping); and ``collect`` again with
+  :class:`~drivefx_core.castcache.RolloutCastCache`, as a trial runs it,
+  alternated with the plain one.
 
     python benchmarks/profile_rollout.py --out benchmarks/results/profile_rollout
 
@@ -43,6 +45,7 @@ from ratio_helpers import ImageSpaceEnv  # noqa: E402
 
 from drivefx_core import policy_kwargs  # noqa: E402
 from drivefx_core.allocator import apply_allocator  # noqa: E402
+from drivefx_core.castcache import RolloutCastCache  # noqa: E402
 from drivefx_core.measure.bench import env_step_fn, make_bench_vec_env  # noqa: E402
 from drivefx_core.options import PAPER_OBS_SHAPE  # noqa: E402
 from drivefx_core.speed import policy_speed_kwargs, resolve_speed  # noqa: E402
@@ -95,19 +98,22 @@ def forward_ms(model, n_envs: int, repeats: int, calls: int = 20) -> list[float]
     return out
 
 
-def collect_ms(model, steps: int, repeats: int) -> list[float]:
-    """SB3's real ``collect_rollouts`` for ``steps`` vectorised steps, ms per step."""
+def collect_ms(model, steps: int, repeats: int) -> dict[str, list[float]]:
+    """SB3's real ``collect_rollouts`` for ``steps`` vectorised steps, ms per step, without and with
+    :class:`~drivefx_core.castcache.RolloutCastCache` (what a trial uses), alternated."""
     from stable_baselines3.common.callbacks import CallbackList
 
     model._setup_learn(total_timesteps=10**9, callback=None, reset_num_timesteps=True)
-    cb = CallbackList([])
-    cb.init_callback(model)
-    out = []
+    sides = {"plain": CallbackList([]), "cast_cache": CallbackList([RolloutCastCache()])}
+    for cb in sides.values():
+        cb.init_callback(model)
+    out: dict[str, list[float]] = {k: [] for k in sides}
     for r in range(repeats + 1):
-        t = time.perf_counter()
-        model.collect_rollouts(model.env, cb, model.rollout_buffer, n_rollout_steps=steps)
-        if r:  # the first is a warm-up
-            out.append((time.perf_counter() - t) / steps * 1e3)
+        for k in (list(sides) if r % 2 == 0 else list(reversed(sides))):
+            t = time.perf_counter()
+            model.collect_rollouts(model.env, sides[k], model.rollout_buffer, n_rollout_steps=steps)
+            if r:  # the first round is a warm-up
+                out[k].append((time.perf_counter() - t) / steps * 1e3)
     return out
 
 
@@ -147,13 +153,15 @@ def main(argv: list[str] | None = None) -> int:
         try:
             model = PPO("CnnPolicy", venv, n_steps=args.steps, device="cpu", seed=0, verbose=0,
                         policy_kwargs=policy_kwargs(name, **policy_speed_kwargs(s)))
+            collect = collect_ms(model, args.steps, args.repeats)
             row = {"extractor": name, "speed": s["label"], "forward_ms": forward_ms(model, n, args.repeats),
-                   "collect_ms": collect_ms(model, args.steps, args.repeats)}
+                   "collect_ms": collect["plain"], "collect_cast_cache_ms": collect["cast_cache"]}
         finally:
             venv.close()
         result["rows"].append(row)
         print(f"{name} ({s['label']}): forward {statistics.median(row['forward_ms']):.2f} ms, collect "
-              f"{statistics.median(row['collect_ms']):.2f} ms/step", flush=True)
+              f"{statistics.median(row['collect_ms']):.2f} ms/step, with the cast cache "
+              f"{statistics.median(row['collect_cast_cache_ms']):.2f}", flush=True)
     result["load_average_end"] = list(os.getloadavg())
     out = Path(args.out)
     out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
@@ -175,11 +183,19 @@ def markdown(r: dict[str, Any]) -> str:
              "| extractor | speed options | policy forward ms (batch "
              f"{r['envs']}) | collect_rollouts ms/step | env share | plumbing share | forward share | rest |",
              "|---|---|---:|---:|---:|---:|---:|---:|"]
+    cached = []
     for row in r["rows"]:
         fwd, col = med(row["forward_ms"]), med(row["collect_ms"])
         rest = col - sub - fwd
         lines.append(f"| {row['extractor']} | {row['speed']} | {fwd:.2f} | {col:.2f} | {(sub - plumb) / col:.0%} | "
                      f"{plumb / col:.0%} | {fwd / col:.0%} | {rest / col:.0%} |")
+        if "collect_cast_cache_ms" in row:
+            cc = med(row["collect_cast_cache_ms"])
+            cached.append(f"| {row['extractor']} | {row['speed']} | {col:.2f} | {cc:.2f} | {col / cc:.2f}x |")
+    if cached:
+        lines += ["", "`collect_rollouts` without and with `RolloutCastCache` (bf16 weight casts once per "
+                  "rollout; what a trial uses), alternated in the same process, ms per step:", "",
+                  "| extractor | speed options | plain | cast cache | ratio |", "|---|---|---:|---:|---:|", *cached]
     return "\n".join(lines) + "\n"
 
 

@@ -41,6 +41,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from drivefx_core.allocator import apply_allocator
 from drivefx_core.baselines import UNTRAINED_FILE, evaluate_untrained  # noqa: F401  (a trial file)
+from drivefx_core.castcache import RolloutCastCache
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, check_device, fingerprint_settings
 from drivefx_core.errors import (
     ConfigError,
@@ -711,8 +712,11 @@ class _TrialRun:
         callbacks = self.callbacks()
         remaining = cfg.train.steps - int(model.num_timesteps)
         if remaining > 0:
-            model.learn(total_timesteps=remaining, callback=callbacks,
-                        reset_num_timesteps=resumed_from is None)
+            try:
+                model.learn(total_timesteps=remaining, callback=callbacks,
+                            reset_num_timesteps=resumed_from is None)
+            finally:
+                self.cast_cache.release()  # never into a later update, whatever stopped learn
         train_seconds = clock.train_seconds()
         self.logger.close()
         self.logger = None
@@ -737,7 +741,7 @@ class _TrialRun:
         return speed
 
     def callbacks(self) -> CallbackList:
-        """Checkpoints, periodic evaluation and the progress bar of ``learn``."""
+        """bf16 casts once per rollout, checkpoints, periodic evaluation and the progress bar of ``learn``."""
         spec, cfg = self.spec, self.cfg
         self.progress = RichProgressCallback(
             cfg.train.steps, spec.description or f"{spec.label or spec.extractor} seed {spec.seed}",
@@ -745,7 +749,9 @@ class _TrialRun:
         )
         self.checkpointer = AtomicCheckpoint(self, cfg.train.checkpoint_freq,
                                              cfg.train.keep_checkpoints, self.clock)
+        self.cast_cache = RolloutCastCache()
         return CallbackList([
+            self.cast_cache,  # first: held before the others' rollout-start work, released after
             self.checkpointer,
             PeriodicEval(self, self.eval_env, cfg.eval.freq,
                          eval_seeds(cfg.eval.periodic_episodes, cfg.eval.first_seed),

@@ -30,7 +30,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("model", ("drivefx_core.model", "drivefx_core.model.*")),
     ("runtime", ("drivefx_core.runtime", "drivefx_core.runtime.*", "drivefx_core.speed",
                  "drivefx_core.optim")),
-    ("sb3", ("drivefx_core.extractor", "drivefx_core.progress")),
+    ("sb3", ("drivefx_core.extractor", "drivefx_core.progress", "drivefx_core.castcache")),
     ("api", ("drivefx_core", "drivefx_core.testing", "drivefx_core.contract_targets")),
     ("io", ("drivefx_core.config", "drivefx_core.provenance", "drivefx_core.studylock")),
     ("evaluation", ("drivefx_core.evaluation", "drivefx_core.integrity", "drivefx_core.baselines")),

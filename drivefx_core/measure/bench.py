@@ -47,6 +47,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from drivefx_core.castcache import RolloutCastCache
 from drivefx_core.config import check_device
 from drivefx_core.errors import ConfigError, UnknownExtractorError
 from drivefx_core.extractor import build_extractor, policy_kwargs
@@ -435,10 +436,14 @@ def ppo_throughput(
         model.n_epochs = 1
         model.learn(total_timesteps=per_iter)
         model.n_epochs = n_epochs
-        timer = _ppo_timer()
+        timer, cast_cache = _ppo_timer(), RolloutCastCache()  # as a trial trains
         synchronize(dev)
         t_start = time.perf_counter()
-        model.learn(total_timesteps=per_iter * iterations, callback=timer, reset_num_timesteps=False)
+        try:
+            model.learn(total_timesteps=per_iter * iterations, callback=[cast_cache, timer],
+                        reset_num_timesteps=False)
+        finally:
+            cast_cache.release()
         synchronize(dev)
         t_end = time.perf_counter()
     finally:
