@@ -200,9 +200,19 @@ def block_ranking(files: StudyFiles) -> str:
         n = surv["n_seeds"]
         rows.append([rank, f"`{arm}`", n, _ci(surv["iqm"], n=n), _ci(ret["iqm"], 1, n=n),
                      f"x{_num(vs.get('ratio'))}" if vs else "n/a", _ci(diff, n=vs.get("n")) if diff else "n/a",
+                     _endings(files.summary_row(arm)),
                      _num(sum(train) / len(train) / 60, 1) if train else "n/a"])
     return _table(["rank", "arm", "seeds", "survival s, IQM [95% CI]", "return, IQM [95% CI]",
-                   "survival vs untrained", "trained - untrained, s [95% CI]", "train min per trial"], rows)
+                   "survival vs untrained", "trained - untrained, s [95% CI]",
+                   "races ending in a crash / off the road", "train min per trial"], rows)
+
+
+def _endings(row: Mapping[str, str]) -> str:
+    """How an arm's evaluation races end (summary.csv: mean over seeds of each seed's rate)."""
+    try:
+        return f"{float(row['crash_rate']):.0%} / {float(row['off_road_rate']):.0%}"
+    except (KeyError, ValueError):
+        return "n/a"
 
 
 def block_baselines(files: StudyFiles) -> str:
