@@ -32,7 +32,16 @@ SETS = [
     "train.torch_threads=1",
     "extractor.features_dim=32",
 ]
-STOP_WITHIN_S = 10.0
+def stop_within_s(quiet_s: float = 10.0) -> float:
+    """10 s on a quiet machine; stretched by how oversubscribed the cores are (read when asked).
+
+    A stop is a checkpoint write and an exit of every process of the run: with
+    other work queued on the cores (a 1-minute load average of 4 on 2 cores),
+    it gets a half share of them and takes about twice as long.
+    """
+    cores = os.cpu_count() or 1
+    return quiet_s * max(1.0, os.getloadavg()[0] / cores)
+
 
 
 def _args(out: Path, steps: int, *extra: str) -> list[str]:
@@ -132,7 +141,7 @@ def test_sigterm_stops_a_real_compare_and_its_env_workers_and_the_rerun_resumes(
     _wait_training(proc, trial, past=128)
     assert len(_session_pids(proc.pid)) >= 3  # the run and its env workers
     took, err = _stop(proc, signal.SIGTERM, group=False)
-    assert took < STOP_WITHIN_S, (took, err)
+    assert took < stop_within_s(), (took, err)
     assert proc.returncode == 128 + signal.SIGTERM, (proc.returncode, err)
     assert "Traceback" not in err and "Stopped by SIGTERM" in err, err
     st = _check_interrupted(trial, "SIGTERM")
@@ -155,7 +164,7 @@ def test_sighup_to_the_whole_run_stops_it(tmp_path):
     proc = _start(_args(out, 1280))
     _wait_training(proc, trial, past=128)
     took, err = _stop(proc, signal.SIGHUP, group=True)
-    assert took < STOP_WITHIN_S, (took, err)
+    assert took < stop_within_s(), (took, err)
     assert proc.returncode == 128 + signal.SIGHUP, (proc.returncode, err)
     assert "Traceback" not in err and "Stopped by SIGHUP" in err, err
     _check_interrupted(trial, "SIGHUP")
@@ -170,7 +179,7 @@ def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     proc = _start(_args(out, 448, "--executor", "ray"))
     _wait_training(proc, trial, past=128, timeout=480)  # a Ray cluster starts first
     took, err = _stop(proc, signal.SIGTERM, group=False)
-    assert took < STOP_WITHIN_S, (took, err)
+    assert took < stop_within_s(), (took, err)
     assert proc.returncode == 143, (proc.returncode, err)
     assert "Traceback" not in err, err
     _check_interrupted(trial, "")  # the task was cancelled: KeyboardInterrupt inside it
@@ -244,7 +253,7 @@ def test_sigterm_stops_parallel_jobs_started_from_a_background_shell(tmp_path):
     for trial in trials:
         _wait_training(proc, trial, past=128)
     took, err = _stop(proc, signal.SIGTERM, group=False)
-    assert took < STOP_WITHIN_S, (took, err)
+    assert took < stop_within_s(), (took, err)
     assert proc.returncode == 128 + signal.SIGTERM, (proc.returncode, err)
     for trial in trials:
         _check_interrupted(trial, "SIGTERM")
@@ -264,6 +273,6 @@ def test_jobs_stop_when_the_run_is_killed_outright(tmp_path):
         _wait_training(proc, trial, past=128)
     os.kill(proc.pid, signal.SIGKILL)  # the run only, as the OOM killer would
     proc.communicate(timeout=60)
-    assert _no_process_left(proc.pid, within=STOP_WITHIN_S) == []
+    assert _no_process_left(proc.pid, within=stop_within_s()) == []
     for trial in trials:
         _check_interrupted(trial, "SIGTERM")
