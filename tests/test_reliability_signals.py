@@ -58,9 +58,12 @@ def _env() -> dict[str, str]:
 
 def _start(args: list[str]) -> subprocess.Popen:
     exe = Path(sys.executable).with_name("drivefx")
-    # own session: the test can find (and finally kill) every process of the run
+    # own session: the test can find (and finally kill) every process of the run; SIGHUP at
+    # its default, as from a terminal, even when the suite itself runs under nohup (drivefx
+    # keeps an inherited SIG_IGN on purpose, so the run would ignore the test's SIGHUP)
     return subprocess.Popen([str(exe), *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=_env(), start_new_session=True)
+                            text=True, env=_env(), start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_DFL))
 
 
 def _status(trial: Path) -> dict:
