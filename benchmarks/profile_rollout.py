@@ -103,6 +103,8 @@ def collect_ms(model, steps: int, repeats: int) -> dict[str, list[float]]:
     :class:`~drivefx_core.castcache.RolloutCastCache` (what a trial uses), alternated."""
     from stable_baselines3.common.callbacks import CallbackList
 
+    # SB3's private set-up of learn() (env reset, buffers): collect_rollouts needs it, and
+    # calling learn() itself would add an update to what is timed
     model._setup_learn(total_timesteps=10**9, callback=None, reset_num_timesteps=True)
     sides = {"plain": CallbackList([]), "cast_cache": CallbackList([RolloutCastCache()])}
     for cb in sides.values():

@@ -179,11 +179,11 @@ def profile_update(name: str, speed: dict[str, Any] | None, samples: int) -> dic
 
     kw = policy_speed_kwargs(speed) if speed else {}
     fn, _ = ppo_update_fn(PAPER_OBS_SHAPE, policy_kwargs(name, **kw), samples=samples, device="cpu")
-    plain = [_best_seconds(fn, 2)]
+    plain_s = _best_seconds(fn, 2)
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
         fn()
     out = classify(list(prof.events()), PAPER_OBS_SHAPE)
-    out.update(unprofiled_s=plain[0], samples=samples, speed=kw or "SB3 defaults", threads=torch.get_num_threads())
+    out.update(unprofiled_s=plain_s, samples=samples, speed=kw or "SB3 defaults", threads=torch.get_num_threads())
     return out
 
 
