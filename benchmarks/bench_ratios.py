@@ -55,6 +55,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -184,6 +185,27 @@ def extractor_overhead(obs_shape, samples: int, repeats: int, device: str) -> di
             "overhead_best": round(min(times["drivefx"]) / min(times["bare_sb3"]) - 1, 4)}
 
 
+def fresh_process_times(name: str, obs_shape, samples: int, device: str,
+                        variants: Mapping[str, Mapping[str, Any]], repeats: int, *, tag: str,
+                        first: int = 0) -> dict[str, list[float]]:
+    """Median PPO-update seconds per variant and round, each run in a fresh process.
+
+    ``variants`` maps a name to keyword arguments of ``ratio_helpers.update_in_subprocess``
+    (settings read at process start: OpenMP's environment, torch threads, the allocator).
+    The order reverses every other round, starting with round ``first``, so that no
+    variant always runs first on a machine whose speed drifts.
+    """
+    keys = list(variants)
+    times: dict[str, list[float]] = {k: [] for k in keys}
+    for r in range(repeats):
+        for k in (keys if (first + r) % 2 == 0 else keys[::-1]):
+            log(f"{tag} {k} rep {r + 1}/{repeats}")
+            res = ratio_helpers.update_in_subprocess(name, obs_shape, samples=samples, repeats=2, device=device,
+                                                     **variants[k])
+            times[k].append(med(res["seconds"]))
+    return times
+
+
 # -- (b) speed options on vs off ------------------------------------------------------------
 
 
@@ -218,15 +240,10 @@ def speed_ratios(names, obs_shape, samples: int, repeats: int, device: str, reca
         if sub_repeats:
             # every speed option, the thread setting included, which OpenMP reads at process start:
             # SB3 defaults and drivefx's options each in fresh processes, alternated
-            sub: dict[str, list[float]] = {"defaults": [], "all": []}
-            for r in range(sub_repeats):
-                for k in (("defaults", "all") if r % 2 == 0 else ("all", "defaults")):
-                    log(f"(b) PPO update {name} fresh process {k} rep {r + 1}/{sub_repeats}")
-                    res = ratio_helpers.update_in_subprocess(
-                        name, obs_shape, samples=samples, repeats=2, device=device,
-                        speed=s if k == "all" else None, env=FAST_ENV if k == "all" else DEFAULT_ENV,
-                        allocator="keep" if k == "all" else "system")
-                    sub[k].append(med(res["seconds"]))
+            sub = fresh_process_times(name, obs_shape, samples, device, {
+                "defaults": {"env": DEFAULT_ENV, "allocator": "system"},
+                "all": {"speed": s, "env": FAST_ENV, "allocator": "keep"},
+            }, sub_repeats, tag=f"(b) PPO update {name} fresh process")
             row["fresh_process_seconds"] = sub
             row["defaults_obs_per_s"] = round(samples / med(sub["defaults"]), 2)
             row["all_obs_per_s"] = round(samples / med(sub["all"]), 2)
@@ -348,21 +365,13 @@ def end_to_end(names, obs_shape, rollout: int, n_envs_fast: int, device: str,
 def thread_settings(names, obs_shape, samples: int, repeats: int, device: str) -> list[dict[str, Any]]:
     """OpenMP wait policy and torch threads, each variant in a fresh process (read at start-up)."""
     variants = {
-        "default": ({}, None),
-        "1 thread": ({}, 1),
-        "OMP_WAIT_POLICY=PASSIVE": ({"OMP_WAIT_POLICY": "PASSIVE"}, None),
+        "default": {"env": {}},
+        "1 thread": {"env": {}, "threads": 1},
+        "OMP_WAIT_POLICY=PASSIVE": {"env": {"OMP_WAIT_POLICY": "PASSIVE"}},
     }
     rows = []
     for name in names:
-        times: dict[str, list[float]] = {k: [] for k in variants}
-        for r in range(repeats):
-            order = list(variants) if r % 2 == 0 else list(reversed(list(variants)))
-            for k in order:
-                log(f"(e) {name} {k} rep {r + 1}/{repeats}")
-                env, n = variants[k]
-                res = ratio_helpers.update_in_subprocess(name, obs_shape, samples=samples, repeats=2, device=device,
-                                                 env=env, threads=n)
-                times[k].append(med(res["seconds"]))
+        times = fresh_process_times(name, obs_shape, samples, device, variants, repeats, tag=f"(e) {name}")
         base = med(times["default"])
         rows.append({"extractor": name, "samples": samples, "seconds": times,
                      **{f"{k} obs/s": round(samples / med(v), 2) for k, v in times.items()},
@@ -383,13 +392,10 @@ def allocator_ratios(names, obs_shape, samples: int, repeats: int, device: str) 
     rows = []
     for i, name in enumerate(names):
         s = resolve_speed(name, obs_shape, "auto", "auto", device, fused_adam="auto")  # cached by (b)
-        times: dict[str, list[float]] = {"system": [], "keep": []}
-        for r in range(repeats):
-            for k in (("system", "keep") if (i + r) % 2 == 0 else ("keep", "system")):
-                log(f"(f) {name} {s['label']} allocator {k} rep {r + 1}/{repeats}")
-                res = ratio_helpers.update_in_subprocess(name, obs_shape, samples=samples, repeats=2,
-                                                         device=device, speed=s, allocator=k)
-                times[k].append(med(res["seconds"]))
+        times = fresh_process_times(name, obs_shape, samples, device, {
+            "system": {"speed": s, "allocator": "system"},
+            "keep": {"speed": s, "allocator": "keep"},
+        }, repeats, tag=f"(f) {name} {s['label']} allocator", first=i)
         rows.append({"extractor": name, "settings": s["label"], "samples": samples, "seconds": times,
                      "system_obs_per_s": round(samples / med(times["system"]), 2),
                      "keep_obs_per_s": round(samples / med(times["keep"]), 2),

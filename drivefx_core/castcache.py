@@ -26,8 +26,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 def uses_bf16(model: Any) -> bool:
     """Whether ``model``'s features extractor runs its forward under bf16 autocast."""
     extractor = getattr(model.policy, "features_extractor", None)
-    settings = getattr(extractor, "_speed_settings", None) or getattr(extractor, "speed_request", None) or {}
-    return settings.get("precision") == "bf16"
+    return getattr(extractor, "precision", None) == "bf16"
 
 
 class RolloutCastCache(BaseCallback):

@@ -100,3 +100,15 @@ def test_fp32_extractors_hold_nothing():
     probe = Probe(cache)
     model.learn(total_timesteps=8, callback=[cache, probe])
     assert probe.seen and not any(probe.seen)
+
+
+def test_precision_is_the_resolved_setting_once_decided():
+    from drivefx_core.extractor import DrivefxExtractor
+
+    space = NoisyImageEnv.observation_space
+    bf16 = DrivefxExtractor(space, extractor="nature_cnn", features_dim=32, precision="bf16")
+    assert bf16.precision == "bf16"
+    bf16(torch.zeros(1, *space.shape))
+    assert bf16.precision == bf16.speed_settings["precision"] == "bf16"
+    assert DrivefxExtractor(space, extractor="nature_cnn", features_dim=32).precision == "fp32"
+    assert DrivefxExtractor(space, extractor="nature_cnn", features_dim=32, precision="auto").precision == "auto"

@@ -229,6 +229,16 @@ class ConcreteExtractor(BaseFeaturesExtractor):
         self._channels_last_applied = False
         self._compiled = None
 
+    @property
+    def precision(self) -> str:
+        """The precision the forward runs in (``"fp32"``, ``"bf16"``...).
+
+        The resolved setting once the first forward (or :meth:`resolve_speed`) has
+        decided it; before that the request, which may still be ``"auto"``.
+        """
+        settings = self._speed_settings or self.speed_request
+        return str(settings.get("precision", self.speed_request["precision"]))
+
     def _features(self, observations: torch.Tensor) -> torch.Tensor:
         return self.projection(self.flatten(self.backbone(self.adapter(observations))))
 
