@@ -52,6 +52,21 @@ def test_every_block_is_computed_from_the_study_files(reported):
     for c in matrix["conditions"]:
         assert f"`{c['id']}`" in blocks["robustness"]
     assert "Mean drop over every perturbation at level 3" in blocks["robustness"]
+    assert "Smallest mean drop" in blocks["robustness"]  # 2 seeds: named, not called separable
+
+
+def test_robustness_reading_separates_by_interval_and_flags_arms_that_learned_little():
+    from drivefx_core.report.results_page import _robustness_reading
+
+    drops = {"a": {"value": 0.5, "ci95": [0.2, 0.9]}, "b": {"value": 1.0, "ci95": [0.8, 1.5]},
+             "c": {"value": 3.0, "ci95": [2.0, 4.0]}}
+    gain = {"a": {"ratio": 1.1}, "b": {"ratio": 2.6}, "c": {"ratio": 2.5}}
+    text = _robustness_reading(["a", "b", "c"], drops, {"a": 5, "b": 5, "c": 5}, gain)
+    assert "**Degrades least: `a`**, mean drop 0.50 [0.20, 0.90] s" in text
+    assert "lies below that of `c`" in text and "overlaps that of `b`" in text
+    assert "`a` survives under x1.5" in text and "`b`" not in text.split("\n")[1]
+    few = _robustness_reading(["a", "b"], drops, {"a": 2, "b": 5}, {})
+    assert "too few arms or seeds" in few and "under x1.5" not in few
 
 
 def test_intervals_from_three_seeds_on():

@@ -366,12 +366,60 @@ def block_robustness(files: StudyFiles, metric: str = "survival_s") -> str:
     summary = ""
     if mean_drop:
         stats = aggregate(mean_drop, reps=int(mx.get("reps", 2000)))
-        order = sorted(mean_drop, key=lambda a: stats[a].estimates["iqm"].value)
-        summary_rows = [[f"`{a}`", _ci(_estimate(stats[a].estimates["iqm"]), n=len(mean_drop[a]))] for a in order]
+        drops = {a: _estimate(stats[a].estimates["iqm"]) for a in mean_drop}
+        order = sorted(mean_drop, key=lambda a: drops[a]["value"])
+        imp = files.report.get("baselines", {}).get("improvement_over_untrained", {})
+        gain = {a: imp.get(a, {}).get("survival_s", {}) for a in order} if metric == "survival_s" else {}
+        summary_rows = []
+        for a in order:
+            row = [f"`{a}`", _ci(drops[a], n=len(mean_drop[a]))]
+            if gain:
+                g = gain[a]
+                row.append(f"x{_num(g.get('ratio'))}" if g else "n/a")
+            summary_rows.append(row)
+        header = ["arm", f"mean drop at level {top}, s"] + (["in-distribution vs untrained"] if gain else [])
         summary = ("\nMean drop over every perturbation at level " f"{top}, per seed, then IQM over seeds "
                    "[95% CI] (smaller degrades less):\n\n"
-                   + _table(["arm", f"mean drop at level {top}, s"], summary_rows))
+                   + _table(header, summary_rows)
+                   + "\n" + _robustness_reading(order, drops, {a: len(v) for a, v in mean_drop.items()}, gain))
     return table + summary
+
+
+#: below this multiple of its untrained network's survival an arm has learned too little to lose
+LEARNED_LITTLE = 1.5
+
+
+def _robustness_reading(order: Sequence[str], drops: Mapping[str, Mapping[str, Any]], seeds: Mapping[str, int],
+                        gain: Mapping[str, Mapping[str, Any]]) -> str:
+    """The arm that degrades least, which arms its interval separates it from, and the floor caveat."""
+    least = order[0]
+    lines = []
+    ci = drops[least].get("ci95")
+    if len(order) > 1 and ci and seeds[least] >= MIN_SEEDS_FOR_CI:
+        apart, overlap = [], []
+        for a in order[1:]:
+            other = drops[a].get("ci95")
+            if not other or seeds[a] < MIN_SEEDS_FOR_CI:
+                continue
+            (apart if other[0] > ci[1] else overlap).append(f"`{a}`")
+        parts = []
+        if apart:
+            parts.append("its interval lies below that of " + ", ".join(apart))
+        if overlap:
+            parts.append("it overlaps that of " + ", ".join(overlap) + " (not separable with these seeds)")
+        lines.append(f"- **Degrades least: `{least}`**, mean drop {_ci(drops[least], n=seeds[least])} s; "
+                     + "; ".join(parts) + ".")
+    else:
+        lines.append(f"- Smallest mean drop: `{least}`, {_ci(drops[least], n=seeds[least])} s "
+                     "(too few arms or seeds to separate it from the others).")
+    little = [a for a in order if gain.get(a) and gain[a].get("ratio") is not None
+              and gain[a]["ratio"] < LEARNED_LITTLE]
+    if little:
+        lines.append("- " + ", ".join(f"`{a}`" for a in little)
+                     + f" survive{'s' if len(little) == 1 else ''} under x{LEARNED_LITTLE} their untrained "
+                     "network's time in-distribution: with little learned there is little to lose, so a small "
+                     "drop there is not evidence of robustness.")
+    return "\n".join(lines) + "\n"
 
 
 def _pair(r: Mapping[str, Any], key: str) -> list[float] | None:
