@@ -174,12 +174,17 @@ def test_sighup_to_the_whole_run_stops_it(tmp_path):
     assert _no_process_left(proc.pid) == []
 
 
+RAY_STEPS = 1472
+
+
 @pytest.mark.timeout(600)
 def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "study"
     trial = out / "nature_cnn" / "seed_0"
-    proc = _start(_args(out, 448, "--executor", "ray"))
+    # 1472 steps, not 448: the stop goes through Ray's task cancellation, which on a loaded
+    # machine took long enough for a 448-step trial to finish first (state done, not interrupted)
+    proc = _start(_args(out, RAY_STEPS, "--executor", "ray"))
     _wait_training(proc, trial, past=128, timeout=480)  # a Ray cluster starts first
     took, err = _stop(proc, signal.SIGTERM, group=False)
     assert took < stop_within_s(), (took, err)
@@ -188,7 +193,7 @@ def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     _check_interrupted(trial, "")  # the task was cancelled: KeyboardInterrupt inside it
     assert _checkpoint_steps(trial)
     assert _no_process_left(proc.pid, within=20) == []  # Ray's own processes included
-    rerun = _start(_args(out, 448))  # either executor resumes the other's study
+    rerun = _start(_args(out, RAY_STEPS))  # either executor resumes the other's study
     _, err = rerun.communicate(timeout=240)
     assert rerun.returncode == 0, err
     st = _status(trial)
