@@ -1,11 +1,16 @@
 """Copy a study's small files, the ones worth committing, to another folder (``drivefx export``).
 
-What is copied: the study's ``study.json``, ``summary.csv``/``.md``, ``baselines.json``, its
+What is copied: the study's ``study.json``, ``baselines.json``, its
 ``report/`` folder, its ``robustness/`` folder (``drivefx robustness``: the matrix and every
 cell's evaluation, so the matrix can be recomputed and its report section rebuilt), and per trial the files that hold its settings and results
 (:data:`TRIAL_FILES`). Never models, checkpoints or TensorBoard events. The copy is a
 study folder: ``drivefx report DEST`` rebuilds the report from it alone (without models,
 so without episode GIFs and attention maps).
+
+What is written: ``export.json`` (where and when the copy was taken; it marks the folder as
+results only, so ``drivefx compare`` refuses to resume into it), and ``summary.csv``/``.md``
+computed from the copied trials. The study's own summary is not copied: a running compare
+writes it when it ends, so mid-study it describes fewer trials than the copy holds.
 """
 
 from __future__ import annotations
@@ -16,7 +21,8 @@ from pathlib import Path
 
 from drivefx_core.baselines import BASELINES_FILE
 from drivefx_core.errors import ConfigError
-from drivefx_core.provenance import read_json
+from drivefx_core.provenance import atomic_write_json, now_iso, read_json
+from drivefx_core.study import EXPORT_FILE, SUMMARY_CSV, SUMMARY_MD, summarize
 from drivefx_core.trial import (
     COMMAND_FILE,
     CONFIG_FILE,
@@ -28,8 +34,9 @@ from drivefx_core.trial import (
     UNTRAINED_FILE,
     VERSIONS_FILE,
 )
+from drivefx_core.version import __version__
 
-STUDY_FILES = ("study.json", "summary.csv", "summary.md", BASELINES_FILE)
+STUDY_FILES = ("study.json", BASELINES_FILE)
 TRIAL_FILES = (CONFIG_FILE, VERSIONS_FILE, STATUS_FILE, COMMAND_FILE, EVALUATION_FILE, UNTRAINED_FILE,
                EVAL_CURVE_FILE, PROGRESS_FILE, ERROR_FILE)
 REPORT_DIR = "report"
@@ -73,6 +80,12 @@ def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: b
     for t in record.get("trials", []):
         for name in TRIAL_FILES:
             copy(Path(t["folder"]) / name)
+    atomic_write_json(dst / EXPORT_FILE, {
+        "source": str(src.resolve()), "exported_at": now_iso(), "drivefx": __version__,
+    })
+    written.append(dst / EXPORT_FILE)
+    summarize(dst).write()  # from the copied trials (export.json present: done on evaluations)
+    written += [dst / SUMMARY_CSV, dst / SUMMARY_MD]
     if report and (src / REPORT_DIR).is_dir():
         for p in sorted((src / REPORT_DIR).iterdir()):
             if p.is_file():

@@ -202,8 +202,12 @@ class TrialCheck:
         }[self.plan]
 
 
-def check_trial(folder: str | os.PathLike) -> TrialCheck:
-    """Check a trial folder's finished state (cheap: hashes, no torch)."""
+def check_trial(folder: str | os.PathLike, *, model: bool = True) -> TrialCheck:
+    """Check a trial folder's finished state (cheap: hashes, no torch).
+
+    ``model=False`` leaves ``model.zip`` unchecked: for the results-only copy of a study
+    (``drivefx export``), whose trials are done on their evaluation alone.
+    """
     folder = Path(folder)
     status, status_why = read_json_file(folder / "status.json")
     if status is not None and (wrong := status_problem(status)):
@@ -228,6 +232,8 @@ def check_trial(folder: str | os.PathLike) -> TrialCheck:
         check.problems["evaluation.json"] = ev_why
     elif sums.get("evaluation.json") and sha256_file(folder / "evaluation.json") != sums["evaluation.json"]:
         check.problems["evaluation.json"] = "changed since it was written (checksum differs)"
+    if not model:
+        return check
     expected = sums.get("model.zip") or (record or {}).get("model_sha256")
     why = model_problem(folder / "model.zip", expected)
     check.model_ok = why is None

@@ -222,11 +222,15 @@ def finished_result(spec: TrialSpec) -> TrialResult | None:
     return res
 
 
-def read_result(folder: str | os.PathLike, label: str = "", extractor: str = "", seed: int = -1) -> TrialResult:
+def read_result(folder: str | os.PathLike, label: str = "", extractor: str = "", seed: int = -1,
+                *, model: bool = True) -> TrialResult:
     """The result recorded in a trial folder (``state`` ``missing`` if it has none,
-    ``damaged`` if it finished once and a file of it is damaged now)."""
+    ``damaged`` if it finished once and a file of it is damaged now).
+
+    ``model=False``: done on its evaluation alone, ``model.zip`` unchecked (an exported study).
+    """
     folder = Path(folder)
-    check = check_trial(folder)
+    check = check_trial(folder, model=model)
     status = check.status or {}
     cfg = read_json(folder / CONFIG_FILE)
     cfg = cfg if isinstance(cfg, dict) else {}

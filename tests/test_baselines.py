@@ -185,6 +185,49 @@ def test_report_rebuilds_from_exported_small_files(studies, tmp_path):
     export_study(seq, dest)  # an earlier export of the same study is updated
 
 
+def test_export_summarises_the_copied_trials_not_the_studys_stale_summary(studies, tmp_path):
+    """A compare writes summary.csv when it ends: exported mid-study, the study's own summary
+    holds fewer trials than the copy. The export's summary is computed from the copied trials,
+    and the copy, results only, refuses a compare or a robustness run into it."""
+    import shutil
+
+    from click.testing import CliRunner
+
+    from drivefx_core.cli.main import cli
+    from drivefx_core.export import export_study
+    from drivefx_core.study import EXPORT_FILE, is_export
+
+    seq, _, _ = studies
+    src = tmp_path / "study"
+    shutil.copytree(seq, src)
+    # the summary as a compare wrote it when seed 1 had not finished yet
+    shutil.move(src / "nature_cnn" / "seed_1", tmp_path / "seed_1")
+    summarize(src).write()
+    shutil.move(tmp_path / "seed_1", src / "nature_cnn" / "seed_1")
+    assert "1/2" in (src / "summary.md").read_text()
+
+    dest = tmp_path / "results" / "tiny"
+    export_study(src, dest)
+    assert is_export(dest) and not is_export(src)
+    assert json.loads((dest / EXPORT_FILE).read_text())["source"] == str(src.resolve())
+    fresh, copied = summarize(src), summarize(dest)  # the copy has no models: done on evaluations
+    assert [r.seeds_done for r in copied.rows] == [2] and not copied.missing
+    assert copied.rows[0].return_mean == fresh.rows[0].return_mean
+    assert copied.rows[0].survival_s_ci == fresh.rows[0].survival_s_ci
+    assert (dest / "summary.csv").read_text() == copied.to_csv()
+    assert "2/2" in (dest / "summary.md").read_text()
+    assert not list(dest.rglob("*.zip"))
+
+    for args, words in ((["compare", "nature_cnn", "--steps", str(STEPS), "--seeds", "2", "--out", str(dest),
+                          *[a for s in SETS for a in ("--set", s)]], "is an export"),
+                        (["robustness", str(dest), "--quick"], "is an export")):
+        res = CliRunner().invoke(cli, args)
+        assert res.exit_code == 2 and "Traceback" not in res.output, res.output
+        lines = [ln for ln in res.stderr.strip().splitlines() if ln.strip()]
+        assert len(lines) == 1 and words in lines[0], res.stderr
+    assert summarize(dest).to_csv() == copied.to_csv()  # nothing was retrained or moved aside
+
+
 @pytest.mark.parametrize("args", [["--jobs", "0"], ["--jobs", "two"], ["--jobs", "2", "--executor", "ray"]])
 def test_jobs_cli_errors(args, tmp_path):
     from click.testing import CliRunner

@@ -58,6 +58,7 @@ from drivefx_core.robustness.conditions import (
     parse_condition,
 )
 from drivefx_core.scenarios import get_scenario, list_scenarios
+from drivefx_core.study import is_export
 
 ROBUSTNESS_DIR = "robustness"
 CELL_FORMAT = 1
@@ -148,6 +149,11 @@ def plan_robustness(
                 continue
             trials.append({"label": arm.label, "folder": arm.folder, "seed": t.seed,
                            "trial": load_trial(t.folder)})
+    if not trials and is_export(data.path):
+        raise ConfigError(
+            f"study {str(data.path)!r} is an export (results only, no models); run the robustness "
+            f"matrix on the study it was exported from, then export it again."
+        )
     if not trials:
         raise ConfigError(
             f"study {str(data.path)!r} has no finished trial with a model.zip; run its compare first."

@@ -40,6 +40,7 @@ from drivefx_core.config import PAPER_EXTRACTORS
 from drivefx_core.executors import Executor, LocalExecutor
 from drivefx_core.study.evaluate import evaluate_run
 from drivefx_core.study.folders import (
+    EXPORT_FILE,
     LOCK_FILE,
     STUDY_FILE,
     STUDY_FORMAT,
@@ -48,6 +49,7 @@ from drivefx_core.study.folders import (
     check_out_arg,
     check_out_dir,
     default_study_dir,
+    is_export,
 )
 from drivefx_core.study.plan import plan_study, plan_train
 from drivefx_core.study.record import Arm, StudyPlan, write_study_record
@@ -66,6 +68,7 @@ from drivefx_core.study.summary import (
 from drivefx_core.study.validate import check_memory, check_model_memory, validate_extractor
 
 __all__ = [
+    "EXPORT_FILE",
     "LOCK_FILE",
     "MIN_SEEDS_FOR_INTERVAL",
     "PAPER_EXTRACTORS",
@@ -88,6 +91,7 @@ __all__ = [
     "compare",
     "default_study_dir",
     "evaluate_run",
+    "is_export",
     "mean_ci",
     "plan_study",
     "plan_train",

@@ -21,7 +21,16 @@ SUMMARY_MD = "summary.md"
 LOCK_FILE = "study.lock"
 
 
+#: written by ``drivefx export`` into its copy: the copy holds results, not models
+EXPORT_FILE = "export.json"
+
+
 STUDY_FORMAT = 1
+
+
+def is_export(out: str | os.PathLike) -> bool:
+    """``out`` is the results-only copy of a study (``drivefx export``): no models, no checkpoints."""
+    return (Path(out) / EXPORT_FILE).is_file()
 
 
 def check_out_arg(out: str | os.PathLike | None, what: str = "--out") -> None:

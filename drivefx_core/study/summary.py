@@ -25,7 +25,7 @@ from drivefx_core.provenance import (
     atomic_write_text,
     read_json,
 )
-from drivefx_core.study.folders import STUDY_FILE, SUMMARY_CSV, SUMMARY_MD
+from drivefx_core.study.folders import STUDY_FILE, SUMMARY_CSV, SUMMARY_MD, is_export
 from drivefx_core.trial import read_result
 
 
@@ -255,8 +255,13 @@ def _duration(s: float) -> str:
 
 
 def summarize(out: str | os.PathLike) -> Summary:
-    """The summary of the study in ``out``, read from its trial folders."""
+    """The summary of the study in ``out``, read from its trial folders.
+
+    In a study's results-only copy (``drivefx export``) a trial is done on its evaluation
+    alone: the copy holds no models to verify.
+    """
     out = Path(out)
+    models = not is_export(out)
     study = read_json(out / STUDY_FILE)
     if study is None or study_record_problem(study):
         raise ConfigError(f"{str(out)!r} is not a study folder (no readable study.json).")
@@ -269,7 +274,7 @@ def summarize(out: str | os.PathLike) -> Summary:
         per_seed: dict[int, dict[str, float]] = {}
         for t in trials:
             folder = out / t["folder"]
-            res = read_result(folder, label, arm["extractor"], t["seed"])
+            res = read_result(folder, label, arm["extractor"], t["seed"], model=models)
             if res.done and res.evaluation is not None:
                 per_seed[t["seed"]] = {**res.evaluation, "train_seconds": res.train_seconds or math.nan}
             else:
