@@ -67,6 +67,8 @@ def test_robustness_reading_separates_by_interval_and_flags_arms_that_learned_li
     assert "`a` survives under x1.5" in text and "`b`" not in text.split("\n")[1]
     few = _robustness_reading(["a", "b"], drops, {"a": 2, "b": 5}, {})
     assert "too few arms or seeds" in few and "under x1.5" not in few
+    one_short = _robustness_reading(["a", "b", "c"], drops, {"a": 5, "b": 2, "c": 5}, {})
+    assert "`b` (2 seeds) not compared (under 3 seeds" in one_short and "lies below that of `c`" in one_short
 
 
 def test_intervals_from_three_seeds_on():

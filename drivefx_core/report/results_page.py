@@ -396,17 +396,21 @@ def _robustness_reading(order: Sequence[str], drops: Mapping[str, Mapping[str, A
     lines = []
     ci = drops[least].get("ci95")
     if len(order) > 1 and ci and seeds[least] >= MIN_SEEDS_FOR_CI:
-        apart, overlap = [], []
+        apart, overlap, unread = [], [], []
         for a in order[1:]:
             other = drops[a].get("ci95")
             if not other or seeds[a] < MIN_SEEDS_FOR_CI:
+                unread.append(f"`{a}` ({seeds[a]} seed{'s' if seeds[a] != 1 else ''})")
                 continue
             (apart if other[0] > ci[1] else overlap).append(f"`{a}`")
         parts = []
+        # separated = the two 95% intervals do not overlap: stricter than a test of the difference
         if apart:
             parts.append("its interval lies below that of " + ", ".join(apart))
         if overlap:
             parts.append("it overlaps that of " + ", ".join(overlap) + " (not separable with these seeds)")
+        if unread:
+            parts.append(", ".join(unread) + f" not compared (under {MIN_SEEDS_FOR_CI} seeds: no interval)")
         lines.append(f"- **Degrades least: `{least}`**, mean drop {_ci(drops[least], n=seeds[least])} s; "
                      + "; ".join(parts) + ".")
     else:
