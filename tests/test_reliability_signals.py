@@ -284,3 +284,34 @@ def test_jobs_stop_when_the_run_is_killed_outright(tmp_path):
     assert _no_process_left(proc.pid, within=stop_within_s()) == []
     for trial in trials:
         _check_interrupted(trial, "SIGTERM")
+
+
+def test_sigterm_stops_a_parallel_robustness_run_at_once_and_the_rerun_reuses_its_cells(
+        tiny_robust_study, tmp_path):
+    """``drivefx robustness --jobs 2`` used to compute every queued trial's cells after a
+    SIGTERM (the process pool's exit waits for them): it must stop within the deadline,
+    leave no worker behind, keep the cells written so far, and the rerun reuse them."""
+    import shutil
+
+    from drivefx_core.robustness.matrix import plan_robustness, run_robustness
+    from tests.tiny_studies import N_CONDITIONS, REPS
+
+    study = tmp_path / "study"
+    shutil.copytree(tiny_robust_study, study, ignore=shutil.ignore_patterns("robustness", "report"))
+    total = len(list(study.glob("*/seed_*/model.zip"))) * N_CONDITIONS
+    cells = study / "robustness" / "cells"
+    proc = _start(["robustness", str(study), "--jobs", "2", "--no-report"])
+    deadline = time.time() + 300
+    while len(list(cells.rglob("*.json"))) < 2 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert proc.poll() is None, f"the run ended before it could be stopped: {proc.communicate()}"
+    seconds, err = _stop(proc, signal.SIGTERM, group=False)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert seconds < stop_within_s(), f"took {seconds:.1f} s to stop"
+    assert not _no_process_left(proc.pid), "a robustness worker outlived the run"
+    lines = [ln for ln in err.splitlines() if ln.strip() and "Warning" not in ln and "gymnasium.make" not in ln]
+    assert lines[-1] == "Stopped by SIGTERM: finished cells are kept; rerun the same command to resume.", err
+    kept = len(list(cells.rglob("*.json")))
+    assert 2 <= kept < total, (kept, total)
+    record = run_robustness(plan_robustness(study), jobs=2, reps=REPS, examples=False)
+    assert record["run"]["cached"] == kept and record["run"]["computed"] == total - kept, record["run"]

@@ -49,7 +49,8 @@ class DrivefxGroup(click.Group):
             # libraries (Ray) may re-raise a stop signal's Interrupted as a plain KeyboardInterrupt
             signum = exc.signum if isinstance(exc, Interrupted) else received()
             by = f"Stopped by {signal_name(signum)}" if signum else "Interrupted"
-            click.echo(f"{by}: finished trials are kept; rerun the same command to resume.", err=True)
+            kept = "finished cells" if ctx.invoked_subcommand == "robustness" else "finished trials"
+            click.echo(f"{by}: {kept} are kept; rerun the same command to resume.", err=True)
             # the shell's convention: 128 + signal number (130 for Ctrl-C, 143 for SIGTERM)
             sys.exit(128 + (signum or signal.SIGINT))
 

@@ -22,6 +22,7 @@ so a rerun recomputes nothing. The in-distribution cell is the trial's own
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
@@ -290,8 +291,13 @@ def run_robustness(
     if jobs > 1 and len(job_list) > 1:
         import multiprocessing
 
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"))
+        try:
             results = list(pool.map(run_trial_cells, job_list))
+        except BaseException:
+            _stop_pool(pool)  # a stop signal, Ctrl-C or an error: not the queued trials' cells first
+            raise
+        pool.shutdown()
         for j, r in zip(job_list, results, strict=True):
             say(f"{j.folder} seed {j.seed}: {r['computed']} computed, {r['cached']} cached")
     else:
@@ -312,6 +318,28 @@ def run_robustness(
             first = first_line(exc)
             say(f"no example image: {type(exc).__name__}: {first}")
     return matrix
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued trials and end the running workers now.
+
+    Leaving the pool's ``with`` block would wait for every queued trial: a SIGTERM to
+    ``drivefx robustness --jobs N`` computed the whole matrix before it exited. Each cell
+    is written whole (atomically) when it finishes, so ending a worker loses at most the
+    cell it was computing; the rerun computes it and reuses the rest.
+    """
+    stop = getattr(pool, "terminate_workers", None)  # Python 3.14+
+    if stop is not None:
+        stop()
+        return
+    # before 3.14 there is no public way; shutdown() forgets the processes, so take them first
+    workers = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in workers:
+        with contextlib.suppress(OSError, ValueError):
+            proc.terminate()
+    for proc in workers:
+        proc.join(timeout=10)
 
 
 def _examples(plan: RobustnessPlan) -> None:
