@@ -65,6 +65,9 @@ def test_robustness_reading_separates_by_interval_and_flags_arms_that_learned_li
     assert "**Degrades least: `a`**, mean drop 0.50 [0.20, 0.90] s" in text
     assert "lies below that of `c`" in text and "overlaps that of `b`" in text
     assert "`a` survives under x1.5" in text and "`b`" not in text.split("\n")[1]
+    # among the arms that learned, b (the smaller drop) against c
+    assert "**Among the arms that learned (x1.5 or more), degrades least: `b`**, mean drop 1.00 [0.80, 1.50] s; " \
+           "its interval lies below that of `c`." in text
     few = _robustness_reading(["a", "b"], drops, {"a": 2, "b": 5}, {})
     assert "too few arms or seeds" in few and "under x1.5" not in few
     one_short = _robustness_reading(["a", "b", "c"], drops, {"a": 5, "b": 2, "c": 5}, {})

@@ -391,39 +391,52 @@ LEARNED_LITTLE = 1.5
 
 def _robustness_reading(order: Sequence[str], drops: Mapping[str, Mapping[str, Any]], seeds: Mapping[str, int],
                         gain: Mapping[str, Mapping[str, Any]]) -> str:
-    """The arm that degrades least, which arms its interval separates it from, and the floor caveat."""
-    least = order[0]
-    lines = []
-    ci = drops[least].get("ci95")
-    if len(order) > 1 and ci and seeds[least] >= MIN_SEEDS_FOR_CI:
-        apart, overlap, unread = [], [], []
-        for a in order[1:]:
-            other = drops[a].get("ci95")
-            if not other or seeds[a] < MIN_SEEDS_FOR_CI:
-                unread.append(f"`{a}` ({seeds[a]} seed{'s' if seeds[a] != 1 else ''})")
-                continue
-            (apart if other[0] > ci[1] else overlap).append(f"`{a}`")
-        parts = []
-        # separated = the two 95% intervals do not overlap: stricter than a test of the difference
-        if apart:
-            parts.append("its interval lies below that of " + ", ".join(apart))
-        if overlap:
-            parts.append("it overlaps that of " + ", ".join(overlap) + " (not separable with these seeds)")
-        if unread:
-            parts.append(", ".join(unread) + f" not compared (under {MIN_SEEDS_FOR_CI} seeds: no interval)")
-        lines.append(f"- **Degrades least: `{least}`**, mean drop {_ci(drops[least], n=seeds[least])} s; "
-                     + "; ".join(parts) + ".")
-    else:
-        lines.append(f"- Smallest mean drop: `{least}`, {_ci(drops[least], n=seeds[least])} s "
-                     "(too few arms or seeds to separate it from the others).")
+    """The arm that degrades least, which arms its interval separates it from, and the floor caveat.
+
+    When some arms learned little (under x1.5 their untrained network), the same reading is
+    repeated over the arms that did learn: among those the comparison means something.
+    """
     little = [a for a in order if gain.get(a) and gain[a].get("ratio") is not None
               and gain[a]["ratio"] < LEARNED_LITTLE]
+    lines = [_least_drop_line(order, drops, seeds)]
     if little:
         lines.append("- " + ", ".join(f"`{a}`" for a in little)
                      + f" survive{'s' if len(little) == 1 else ''} under x{LEARNED_LITTLE} their untrained "
                      "network's time in-distribution: with little learned there is little to lose, so a small "
                      "drop there is not evidence of robustness.")
+        learned = [a for a in order if a not in little]
+        if len(learned) > 1:
+            lines.append(_least_drop_line(learned, drops, seeds,
+                                          among=f"Among the arms that learned (x{LEARNED_LITTLE} or more), "))
     return "\n".join(lines) + "\n"
+
+
+def _least_drop_line(order: Sequence[str], drops: Mapping[str, Mapping[str, Any]], seeds: Mapping[str, int],
+                     among: str = "") -> str:
+    """``order[0]`` (smallest drop) against each other arm of ``order``, by their 95% intervals."""
+    least = order[0]
+    ci = drops[least].get("ci95")
+    if len(order) < 2 or not ci or seeds[least] < MIN_SEEDS_FOR_CI:
+        head = f"{among}smallest mean drop" if among else "Smallest mean drop"
+        return (f"- {head}: `{least}`, {_ci(drops[least], n=seeds[least])} s "
+                "(too few arms or seeds to separate it from the others).")
+    apart, overlap, unread = [], [], []
+    for a in order[1:]:
+        other = drops[a].get("ci95")
+        if not other or seeds[a] < MIN_SEEDS_FOR_CI:
+            unread.append(f"`{a}` ({seeds[a]} seed{'s' if seeds[a] != 1 else ''})")
+            continue
+        (apart if other[0] > ci[1] else overlap).append(f"`{a}`")
+    parts = []
+    # separated = the two 95% intervals do not overlap: stricter than a test of the difference
+    if apart:
+        parts.append("its interval lies below that of " + ", ".join(apart))
+    if overlap:
+        parts.append("it overlaps that of " + ", ".join(overlap) + " (not separable with these seeds)")
+    if unread:
+        parts.append(", ".join(unread) + f" not compared (under {MIN_SEEDS_FOR_CI} seeds: no interval)")
+    head = f"{among}degrades least" if among else "Degrades least"
+    return f"- **{head}: `{least}`**, mean drop {_ci(drops[least], n=seeds[least])} s; " + "; ".join(parts) + "."
 
 
 def _pair(r: Mapping[str, Any], key: str) -> list[float] | None:
