@@ -59,7 +59,7 @@ from drivefx_core.robustness.conditions import (
     parse_condition,
 )
 from drivefx_core.scenarios import get_scenario, list_scenarios
-from drivefx_core.study import EXPORT_FILE, is_export
+from drivefx_core.study import export_source, is_export
 
 ROBUSTNESS_DIR = "robustness"
 CELL_FORMAT = 1
@@ -151,10 +151,9 @@ def plan_robustness(
             trials.append({"label": arm.label, "folder": arm.folder, "seed": t.seed,
                            "trial": load_trial(t.folder)})
     if not trials and is_export(data.path):
-        source = (read_json(Path(data.path) / EXPORT_FILE) or {}).get("source", "the study it was exported from")
         raise ConfigError(
             f"study {str(data.path)!r} is an export (results only, no models); run the robustness "
-            f"matrix on {source!r}, then export it again."
+            f"matrix on {export_source(data.path)!r}, then export it again."
         )
     if not trials:
         raise ConfigError(

@@ -49,6 +49,7 @@ from drivefx_core.study.folders import (
     check_out_arg,
     check_out_dir,
     default_study_dir,
+    export_source,
     is_export,
 )
 from drivefx_core.study.plan import plan_study, plan_train
@@ -91,6 +92,7 @@ __all__ = [
     "compare",
     "default_study_dir",
     "evaluate_run",
+    "export_source",
     "is_export",
     "mean_ci",
     "plan_study",

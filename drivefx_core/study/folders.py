@@ -8,6 +8,7 @@ from pathlib import Path
 
 from drivefx_core.config import Config
 from drivefx_core.errors import ConfigError
+from drivefx_core.provenance import read_json
 
 STUDY_FILE = "study.json"
 
@@ -31,6 +32,13 @@ STUDY_FORMAT = 1
 def is_export(out: str | os.PathLike) -> bool:
     """``out`` is the results-only copy of a study (``drivefx export``): no models, no checkpoints."""
     return (Path(out) / EXPORT_FILE).is_file()
+
+
+def export_source(out: str | os.PathLike) -> str:
+    """The study folder an export was copied from, as its ``export.json`` records it."""
+    record = read_json(Path(out) / EXPORT_FILE)
+    source = record.get("source") if isinstance(record, dict) else None
+    return str(source) if source else "the study it was exported from"
 
 
 def check_out_arg(out: str | os.PathLike | None, what: str = "--out") -> None:

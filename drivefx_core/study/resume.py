@@ -28,7 +28,7 @@ from drivefx_core.provenance import (
     read_json,
     refuse_other_settings,
 )
-from drivefx_core.study.folders import EXPORT_FILE, LOCK_FILE, STUDY_FILE, is_export
+from drivefx_core.study.folders import LOCK_FILE, STUDY_FILE, export_source, is_export
 from drivefx_core.study.record import StudyPlan
 from drivefx_core.trial import check_trial_folder
 
@@ -44,10 +44,9 @@ def check_existing_study(plan: StudyPlan) -> None:
             "wait for it or stop it first."
         )
     if is_export(out):
-        source = (read_json(out / EXPORT_FILE) or {}).get("source", "the study it was exported from")
         raise ConfigError(
             f"{str(out)!r} is an export of a study (results only, no models to resume from); run the "
-            f"compare on {source!r} instead, or use a new --out folder."
+            f"compare on {export_source(out)!r} instead, or use a new --out folder."
         )
     old = read_json(out / STUDY_FILE)
     if old is not None and study_record_problem(old):
