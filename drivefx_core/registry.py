@@ -3,7 +3,9 @@
 Plugins are found through the ``drivefx`` entry-point group (the built-ins in
 ``drivefx_plugins`` too). Loading is fault-isolated: a plugin that fails to
 import, or whose hook raises, is recorded as broken with its error and every
-other extractor keeps working. Two plugins registering one name is a conflict
+other extractor keeps working. So is a plugin whose hook has no spec (a
+misspelt ``register_extractor``): pluggy's ``check_pending`` runs after each
+plugin registers, and the error names the hook it meant. Two plugins registering one name is a conflict
 that names both; nothing is silently overwritten or renamed.
 
 ``DRIVEFX_PLUGINS`` limits which plugins load: a comma-separated list of
@@ -13,11 +15,13 @@ loads everything; set to an empty string loads none.
 
 from __future__ import annotations
 
+import difflib
 import fnmatch
 import importlib.metadata as md
 import os
 import re
 import threading
+import types
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -56,6 +60,13 @@ class PluginInfo:
 
 def _error_text(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
+
+
+def _unknown_hook_text(hook: str) -> str:
+    known = [n for n in dir(hookspecs) if getattr(getattr(hookspecs, n), "drivefx_spec", None)]
+    close = difflib.get_close_matches(hook, known, n=1, cutoff=0.6)
+    fix = f"rename it to {close[0]!r}" if close else f"the hooks are {', '.join(sorted(known))}"
+    return f"unknown hook {hook!r} (no drivefx hook has that name); {fix}"
 
 
 def _natural_key(name: str) -> list:
@@ -119,11 +130,42 @@ class Registry:
                 continue
             self._register_plugin(module, ep.name, dist, version, strict=False)
 
+    def _unknown_hooks(self, plugin: object) -> list[str]:
+        """Hooks ``plugin`` implements that no spec declares (pluggy's ``check_pending``, per plugin)."""
+        try:
+            self.pm.check_pending()
+        except pluggy.PluginValidationError as exc:
+            if exc.plugin is not plugin:  # an earlier plugin is never left unvalidated
+                raise
+        else:
+            return []
+        return sorted(
+            h.name for h in self.pm.get_hookcallers(plugin) or []
+            if not h.has_spec() and not h.name.startswith("_")
+        )
+
     def _register_plugin(
         self, plugin: object, name: str, dist: str, version: str, *, strict: bool
     ) -> PluginInfo:
-        self.pm.register(plugin, name=name)
         info = PluginInfo(name, dist, version)
+        try:
+            self.pm.register(plugin, name=name)
+        except pluggy.PluginValidationError as exc:  # a hook with arguments its spec lacks
+            if strict:
+                raise BrokenPluginError(f"plugin {name!r}: {exc}") from exc
+            info.error = str(exc)
+            self._plugins[name] = info
+            return info
+        unknown = self._unknown_hooks(plugin)
+        if unknown:
+            # a misspelt hook registers nothing and would otherwise say nothing
+            info.hooks = unknown
+            info.error = "; ".join(_unknown_hook_text(h) for h in unknown)
+            self.pm.unregister(plugin)
+            if strict:
+                raise BrokenPluginError(f"plugin {name!r}: {info.error}")
+            self._plugins[name] = info
+            return info
         info.hooks = sorted(
             h.name for h in self.pm.get_hookcallers(plugin) or [] if not h.name.startswith("_")
         )
@@ -257,20 +299,34 @@ class Registry:
         )
 
     def _resolve(self, name: str) -> ExtractorSpec | None:
-        """Ask the ``resolve_extractor`` hooks (last registered first, as pluggy does); cache the answer."""
+        """Ask the ``resolve_extractor`` hooks through pluggy (``firstresult``: the first answer wins); cache it."""
         with self._lock:
             if name in self._resolved:
                 return self._resolved[name]
-            for impl in reversed(self.pm.hook.resolve_extractor.get_hookimpls()):
-                spec = impl.function(name=name)
-                if spec is None:
-                    continue
-                info = self._plugins.get(impl.plugin_name)
-                if info is not None and not spec.plugin:
-                    spec = spec.with_origin(info.name, info.distribution, info.version)
-                self._resolved[name] = spec
-                return spec
-            return None
+            spec = self.pm.hook.resolve_extractor(name=name)
+            if spec is None:
+                return None
+            info = self._plugin_defining(spec)
+            if info is not None and not spec.plugin:
+                spec = spec.with_origin(info.name, info.distribution, info.version)
+            self._resolved[name] = spec
+            return spec
+
+    def _plugin_defining(self, spec: ExtractorSpec) -> PluginInfo | None:
+        """The resolver plugin whose module defines ``spec``'s factory.
+
+        pluggy returns the answer, not who gave it. Entry-point plugins are
+        modules of their own, so the module is exact for them; in-process
+        plugins sharing a module go to the first one in pluggy's call order.
+        """
+        factory = getattr(spec.factory, "func", spec.factory)  # functools.partial
+        where = getattr(factory, "__module__", None) or type(factory).__module__
+        for impl in reversed(self.pm.hook.resolve_extractor.get_hookimpls()):  # pluggy's call order
+            plugin = impl.plugin
+            module = plugin.__name__ if isinstance(plugin, types.ModuleType) else type(plugin).__module__
+            if where == module or where.startswith(module + "."):
+                return self._plugins.get(impl.plugin_name)
+        return None
 
     def list(self, pattern: str = "*") -> list[ExtractorSpec]:
         """Usable specs whose name matches the fnmatch ``pattern``, naturally sorted."""

@@ -62,3 +62,19 @@ def test_describe_shows_adapter_layers_params_and_flops():
     assert proc.returncode == 0, proc.stderr
     for needle in ("adapter", "uint8 -> float", "params:", "FLOPs per observation", "backbone"):
         assert needle in proc.stdout
+
+
+def test_plugins_shows_a_misspelt_hook_as_broken_with_the_right_name(tmp_path):
+    from tests.test_registry import MISSPELT
+
+    site = tmp_path / "site"
+    make_plugin_dist(site, "drivefx-misspelt", "drivefx_misspelt", MISSPELT)
+    env = {"PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    proc = run_cli("plugins", "--json", env=env)
+    assert proc.returncode == 0 and "Traceback" not in proc.stderr
+    plugins = {p["name"]: p for p in json.loads(proc.stdout)}
+    bad = plugins["drivefx_misspelt"]
+    assert bad["broken"] and "'register_extractor'" in bad["error"] and "'register_extractors'" in bad["error"]
+    assert not plugins["example"]["broken"] and not plugins["classic"]["broken"]
+    table = run_cli("plugins", env={**env, "COLUMNS": "400"})
+    assert table.returncode == 0 and "broken: unknown hook 'register_extractor'" in table.stdout

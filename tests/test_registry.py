@@ -216,3 +216,71 @@ def test_resolved_specs_record_their_plugin_and_are_cached():
     spec = reg.get("timm/resnet14t")
     assert (spec.plugin, spec.distribution) == ("timm", "drivefx")
     assert reg.get("timm/resnet14t") is spec
+
+
+MISSPELT = """
+from torch import nn
+from drivefx_core import ExtractorSpec, hookimpl
+
+@hookimpl
+def register_extractor(register):
+    register(ExtractorSpec(name="never_seen", family="t", summary="s", factory=nn.Identity))
+"""
+
+
+def test_misspelt_hook_is_a_broken_plugin_naming_the_right_hook(plugin_path):
+    make_plugin_dist(plugin_path, "drivefx-misspelt", "drivefx_misspelt", MISSPELT)
+    make_plugin_dist(plugin_path, "drivefx-fine", "fine_plugin", GOOD.format(name="fine_one"))
+    reg = Registry()
+    info = {p.name: p for p in reg.plugins()}["drivefx_misspelt"]
+    assert info.broken and info.distribution == "drivefx-misspelt"
+    assert "'register_extractor'" in info.error and "'register_extractors'" in info.error
+    assert {"fine_one", "nature_cnn"} <= set(reg.names())  # the others still load
+    assert reg.pm.get_plugin("drivefx_misspelt") is None  # isolated: nothing of it stays registered
+    reg.pm.check_pending()
+    with pytest.raises(UnknownExtractorError, match="drivefx_misspelt.*register_extractors"):
+        reg.get("never_seen")
+
+
+def test_misspelt_hook_in_process_raises_at_once():
+    reg = Registry(load_entry_points=False)
+
+    class Typo:
+        @hookimpl
+        def resolve_extractors(self, name):
+            return None
+
+    with pytest.raises(BrokenPluginError, match="'resolve_extractors'.*'resolve_extractor'"):
+        reg.register_plugin(Typo(), name="typo")
+    assert reg.plugins() == [] and reg.pm.get_plugin("typo") is None
+
+
+def test_hook_with_arguments_its_spec_lacks_is_broken_not_fatal(plugin_path):
+    make_plugin_dist(plugin_path, "drivefx-badargs", "drivefx_badargs", MISSPELT.replace(
+        "register_extractor(register)", "register_extractors(register, extra)"))
+    reg = Registry()
+    info = {p.name: p for p in reg.plugins()}["drivefx_badargs"]
+    assert info.broken and "extra" in info.error
+    assert "nature_cnn" in reg.names()
+
+
+def test_resolve_extractor_is_called_through_pluggy_first_result_wins():
+    reg = Registry(load_entry_points=False)
+    calls = []
+
+    class Late:
+        @hookimpl(trylast=True)
+        def resolve_extractor(self, name):
+            calls.append("late")
+            return _spec(name)
+
+    class Early:
+        @hookimpl
+        def resolve_extractor(self, name):
+            calls.append("early")
+            return _spec(name) if name == "dyn/x" else None
+
+    reg.register_plugin(Early(), name="early")
+    reg.register_plugin(Late(), name="late")  # registered last, but trylast: pluggy asks it last
+    assert reg.get("dyn/x").plugin == "early" and calls == ["early"]
+    assert reg.get("dyn/y").name == "dyn/y" and calls == ["early", "early", "late"]
