@@ -12,9 +12,10 @@ from __future__ import annotations
 import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
-from torch import nn
+if TYPE_CHECKING:  # annotations only: the plugin interface must not load torch (drivefx --help)
+    from torch import nn
 
 ChannelMode = Literal["native", "repeat"]
 
