@@ -60,6 +60,7 @@ from drivefx_core.scenarios.fast_render import (  # noqa: E402
     fast_render_enabled,
     install_fast_rendering,
 )
+from drivefx_core.scenarios.native_sim import BACKEND_KEY, backend_of, install_native  # noqa: E402
 
 #: The paper's reward constants, used for ``info["paper_reward"]`` in every
 #: scenario (the ``paper`` scenario reads them from its config instead).
@@ -82,6 +83,7 @@ DRIVEFX_CONFIG_KEYS = frozenset(
         "ego_speed",
         FAST_RENDER_KEY,
         FAST_LANES_KEY,
+        BACKEND_KEY,
     }
 )
 
@@ -265,6 +267,7 @@ class DrivefxEnvMixin:
         base_keys = set(super().default_config())  # type: ignore[misc]
         full_config = _merge_config(self.SCENARIO, base_keys, stack_size, config)
         _check_values(self.SCENARIO, full_config, self.ACTION_TYPES)
+        backend_of(full_config)  # a wrong backend name fails here, not at the first reset
         # instance copy: AbstractEnv.update_metadata writes into the class dict otherwise
         self.metadata = {
             "render_modes": ["human", "rgb_array"],
@@ -341,6 +344,8 @@ class DrivefxEnvMixin:
         super()._reset()  # type: ignore[misc]
         if fast_lanes_enabled(self.config):  # same answers as stock: installing after the
             install_fast_lanes(self.road)  # vehicles are placed changes nothing
+        if backend_of(self.config) == "native":  # exact: same states as stock (native_sim.py)
+            install_native(self.road)
         self.n_opponents = len([v for v in self.road.vehicles if v not in self.controlled_vehicles])
         self._paint_vehicles()
 

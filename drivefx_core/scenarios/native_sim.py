@@ -1,0 +1,397 @@
+"""The native simulation backend: highway-env's traffic simulation, exact and faster (issue #25).
+
+Config key ``backend``: ``"native"`` (this module) or ``"highway"`` (stock
+highway-env code). With ``"native"``, :func:`install_native` switches an env's
+``Road`` to :class:`NativeRoad` after every reset. Its ``act`` and ``step``
+run, for every vehicle of exactly highway-env's ``Vehicle`` or ``IDMVehicle``
+class, a re-implementation of stock's per-vehicle code on Python floats:
+
+* ``IDMVehicle.act``: ``follow_road``, ``steering_control``, the IDM
+  ``acceleration`` / ``desired_gap`` and the neighbour search (MOBIL's
+  ``change_lane_policy`` stays stock code; it calls the native
+  ``neighbour_vehicles``);
+* ``Vehicle.step``: ``clip_actions``, the bicycle model and
+  ``on_state_update``'s closest-lane search (pruned by fast_lanes' proven
+  bound, then exact distances);
+* the collision loop: the spherical pre-check is computed as stock computes
+  it; only pairs it does not rule out reach stock's ``handle_collisions``.
+
+The vehicles stay highway-env objects with stock state (positions are the same
+arrays, updated in place; headings stay numpy floats where stock's are), so
+observations, rewards, terminations, rendering and resets are stock code.
+Every float operation is stock's, in stock's order (native_lanes.py says why
+that gives the same bits); ``tests/test_native_sim*.py`` compare whole
+episodes step by step with the stock backend.
+
+A road with another lane type, a ``Road`` subclass (intersection's
+``RegulatedRoad``) or ``record_history`` is left to stock code; so is any
+vehicle of another class (MDPVehicle, a user's subclass).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Landmark
+
+from drivefx_core.errors import ConfigError
+from drivefx_core.scenarios.fast_lanes import MIN_INDEXED_LANES, IndexedRoad, lane_box
+from drivefx_core.scenarios.native_lanes import (
+    LaneGeometry,
+    distance_with_heading,
+    geometry_of,
+    heading_at,
+    local_coordinates,
+    on_lane,
+    wrap_to_pi,
+)
+
+#: Env config key choosing the simulation backend, and its values.
+BACKEND_KEY = "backend"
+BACKENDS = ("native", "highway")
+
+_tan, _arctan, _arcsin, _sin, _cos, _power = (
+    np.tan, np.arctan, np.arcsin, np.sin, np.cos, np.power
+)
+_f64 = np.float64
+
+
+def backend_of(config: Any) -> str:
+    """``config[BACKEND_KEY]`` ("highway" when absent); ``ConfigError`` for another value."""
+    value = config.get(BACKEND_KEY, "highway")
+    if value not in BACKENDS:
+        raise ConfigError(
+            f"config[{BACKEND_KEY!r}]={value!r} is not valid: use 'native' (drivefx's exact, "
+            f"faster simulation) or 'highway' (stock highway-env code)."
+        )
+    return value
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    # np.clip of a scalar, NaN kept, as stock's np.clip calls
+    return lo if x < lo else (hi if x > hi else x)
+
+
+def _not_zero(x: float, eps: float = 1e-2) -> float:
+    if abs(x) > eps:
+        return x
+    if x >= 0:
+        return eps
+    return -eps
+
+
+class _RoadCache:
+    """Per-road native data: lane geometries, closest-lane candidates, search lanes."""
+
+    def __init__(self, network: RoadNetwork) -> None:
+        self.network = network
+        self.geometry: dict[int, LaneGeometry] = {}
+        self.lanes: list[tuple[tuple, LaneGeometry, tuple | None]] = []
+        for _from, to_dict in network.graph.items():
+            for _to, lanes in to_dict.items():
+                for _id, lane in enumerate(lanes):
+                    g = geometry_of(lane)
+                    if g is None:
+                        raise ValueError("lane type without native geometry")
+                    self.geometry[id(lane)] = g
+                    self.lanes.append(((_from, _to, _id), g, lane_box(lane)))
+        self.pruned = len(self.lanes) >= MIN_INDEXED_LANES and all(
+            box is not None for _, _, box in self.lanes
+        )
+        self.search: dict[tuple[Any, bool], list[tuple[LaneGeometry, float]]] = {}
+
+    def of(self, lane: Any) -> LaneGeometry:
+        return self.geometry[id(lane)]
+
+    def search_lanes(self, lane_index: Any, connected: bool) -> list[tuple[LaneGeometry, float]]:
+        """Stock neighbour_vehicles' ``lanes_offsets`` for ``lane_index``, as geometries."""
+        key = (lane_index, connected)
+        found = self.search.get(key)
+        if found is None:
+            graph = self.network.graph
+            lane = self.network.get_lane(lane_index)
+            found = [(self.of(lane), 0)]
+            if connected:
+                _from, _to, _id = lane_index
+                for next_lanes in graph.get(_to, {}).values():
+                    if _id < len(next_lanes):
+                        found.append((self.of(next_lanes[_id]), lane.length))
+                    elif next_lanes:
+                        found.append((self.of(next_lanes[0]), lane.length))
+                for to_dict in graph.values():
+                    if _from in to_dict:
+                        prev_lanes = to_dict[_from]
+                        if _id < len(prev_lanes):
+                            prev_lane = prev_lanes[_id]
+                        elif prev_lanes:
+                            prev_lane = prev_lanes[0]
+                        else:
+                            continue
+                        found.append((self.of(prev_lane), -prev_lane.length))
+            self.search[key] = found
+        return found
+
+    def closest_lane_index(self, position: np.ndarray, heading: Any) -> Any:
+        """``RoadNetwork.get_closest_lane_index``: stock's argmin and tie-break, exact distances."""
+        px, py = float(position[0]), float(position[1])
+        h = None if heading is None else float(heading)
+        lanes = self.lanes
+        if not (math.isfinite(px) and math.isfinite(py)) or (h is not None and not math.isfinite(h)):
+            return RoadNetwork.get_closest_lane_index(self.network, position, heading)
+        if not self.pruned:
+            best_i, best_d = -1, math.inf
+            for i, (_, g, _) in enumerate(lanes):
+                d = distance_with_heading(g, px, py, h)
+                if d != d:
+                    return RoadNetwork.get_closest_lane_index(self.network, position, heading)
+                if d < best_d:
+                    best_i, best_d = i, d
+            if best_i < 0:  # every distance infinite: stock's argmin says lane 0
+                return RoadNetwork.get_closest_lane_index(self.network, position, heading)
+            return lanes[best_i][0]
+        # fast_lanes' proof: a lane's distance is at least the distance to its box
+        bounds = []
+        for _, _, (xmin, ymin, xmax, ymax) in lanes:
+            dx = xmin - px if px < xmin else (px - xmax if px > xmax else 0.0)
+            dy = ymin - py if py < ymin else (py - ymax if py > ymax else 0.0)
+            bounds.append(math.sqrt(dx * dx + dy * dy))
+        first = min(range(len(bounds)), key=bounds.__getitem__)
+        best_i, best_d = first, distance_with_heading(lanes[first][1], px, py, h)
+        if best_d != best_d:
+            return RoadNetwork.get_closest_lane_index(self.network, position, heading)
+        for i, (_, g, _) in enumerate(lanes):
+            if i == first or bounds[i] > best_d:
+                continue
+            d = distance_with_heading(g, px, py, h)
+            if d != d:
+                return RoadNetwork.get_closest_lane_index(self.network, position, heading)
+            if d < best_d or (d == best_d and i < best_i):
+                best_i, best_d = i, d
+        return lanes[best_i][0]
+
+
+def _direction(obj: Any) -> tuple[float, float]:
+    heading = obj.heading
+    return float(_cos(heading)), float(_sin(heading))
+
+
+class NativeRoadMixin:
+    """``act``, ``step`` and ``neighbour_vehicles`` of a ``Road``, natively (see the module)."""
+
+    _native: _RoadCache
+
+    # ------------------------------------------------------------ neighbours
+    def neighbour_vehicles(self, vehicle: Any, lane_index: Any = None) -> tuple[Any, Any]:
+        """Stock's ``(front, rear)`` neighbours of ``vehicle`` on ``lane_index``."""
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        cache = self._native
+        searched = cache.search_lanes(lane_index, bool(self.neighbour_vehicles_connected_lanes))
+        pos = vehicle.position
+        s = local_coordinates(searched[0][0], float(pos[0]), float(pos[1]))[0]
+        s_front = s_rear = None
+        v_front = v_rear = None
+        for v in self.vehicles + self.objects:
+            if v is vehicle or isinstance(v, Landmark):
+                continue
+            p = v.position
+            px, py = float(p[0]), float(p[1])
+            for g, offset in searched:
+                s_v, lat_v = local_coordinates(g, px, py)
+                if not on_lane(g, s_v, lat_v, margin=1):
+                    continue
+                s_v += offset
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front = s_v
+                    v_front = v
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear = s_v
+                    v_rear = v
+                break
+        return v_front, v_rear
+
+    # ------------------------------------------------------------------- IDM
+    def _lane_distance(self, ego: Any, other: Any) -> float:
+        g = self._native.of(ego.lane)
+        po, pe = other.position, ego.position
+        return (local_coordinates(g, float(po[0]), float(po[1]))[0]
+                - local_coordinates(g, float(pe[0]), float(pe[1]))[0])
+
+    def _acceleration(self, idm: Any, ego: Any, front: Any) -> float:
+        """``IDMVehicle.acceleration(ego, front)`` with ``idm``'s parameters."""
+        if not ego or not isinstance(ego, Vehicle):
+            return 0
+        target = getattr(ego, "target_speed", 0)
+        if ego.lane and ego.lane.speed_limit is not None:
+            target = _clip(target, 0, ego.lane.speed_limit)
+        acceleration = idm.COMFORT_ACC_MAX * (
+            1 - _power(max(ego.speed, 0) / abs(_not_zero(target)), idm.DELTA)
+        )
+        if front:
+            d = self._lane_distance(ego, front)
+            acceleration -= idm.COMFORT_ACC_MAX * _power(
+                self._desired_gap(idm, ego, front) / _not_zero(d), 2
+            )
+        return acceleration
+
+    @staticmethod
+    def _desired_gap(idm: Any, ego: Any, front: Any) -> float:
+        d0 = idm.DISTANCE_WANTED
+        tau = idm.TIME_WANTED
+        ab = -idm.COMFORT_ACC_MAX * idm.COMFORT_ACC_MIN
+        ec, es = _direction(ego)
+        fc, fs = _direction(front)
+        ev, fv = ego.speed, front.speed
+        # np.dot(ego.velocity - front.velocity, ego.direction), velocity = speed * direction
+        dv = (ev * ec - fv * fc) * ec + (ev * es - fv * fs) * es
+        return d0 + ev * tau + ev * dv / (2 * math.sqrt(ab))
+
+    def _steering_control(self, v: Any, target_lane_index: Any) -> float:
+        g = self._native.of(self.network.get_lane(target_lane_index))
+        pos = v.position
+        lon, lat = local_coordinates(g, float(pos[0]), float(pos[1]))
+        speed = v.speed
+        lane_future_heading = heading_at(g, lon + speed * v.TAU_PURSUIT)
+        lateral_speed_command = -v.KP_LATERAL * lat
+        heading_command = _arcsin(_clip(lateral_speed_command / _not_zero(speed), -1, 1))
+        heading_ref = lane_future_heading + _clip(float(heading_command), -np.pi / 4, np.pi / 4)
+        heading_rate_command = v.KP_HEADING * wrap_to_pi(heading_ref - float(v.heading))
+        slip_angle = _arcsin(
+            _clip(v.LENGTH / 2 / _not_zero(speed) * heading_rate_command, -1, 1)
+        )
+        steering_angle = float(_arctan(2 * _tan(slip_angle)))
+        return float(_clip(steering_angle, -v.MAX_STEERING_ANGLE, v.MAX_STEERING_ANGLE))
+
+    def _idm_act(self, v: Any) -> None:
+        """``IDMVehicle.act()``."""
+        if v.crashed:
+            return
+        # follow_road: lane.after_end(position) with the native longitudinal coordinate
+        g = self._native.of(self.network.get_lane(v.target_lane_index))
+        pos = v.position
+        lon = local_coordinates(g, float(pos[0]), float(pos[1]))[0]
+        if lon > g.length - g.vehicle_length / 2:
+            v.target_lane_index = self.network.next_lane(
+                v.target_lane_index, route=v.route, position=v.position,
+                np_random=self.np_random,
+            )
+        if v.enable_lane_change:
+            v.change_lane_policy()  # stock MOBIL; its neighbour searches are native
+        action = {}
+        steering = self._steering_control(v, v.target_lane_index)
+        action["steering"] = _clip(steering, -v.MAX_STEERING_ANGLE, v.MAX_STEERING_ANGLE)
+        front, _rear = self.neighbour_vehicles(v, v.lane_index)
+        acceleration = self._acceleration(v, v, front)
+        if v.lane_index != v.target_lane_index:
+            front, _rear = self.neighbour_vehicles(v, v.target_lane_index)
+            acceleration = min(acceleration, self._acceleration(v, v, front))
+        action["acceleration"] = _clip(acceleration, -v.ACC_MAX, v.ACC_MAX)
+        v.action = action  # Vehicle.act(action): a non-empty dict is stored
+
+    # ------------------------------------------------------------ kinematics
+    def _vehicle_step(self, v: Any, dt: float) -> None:
+        """``Vehicle.step(dt)`` (an IDMVehicle's timer is advanced by the caller)."""
+        action = v.action
+        speed = v.speed
+        if v.crashed:  # clip_actions
+            action["steering"] = 0
+            action["acceleration"] = -1.0 * speed
+        steering = action["steering"] = float(action["steering"])
+        acceleration = action["acceleration"] = float(action["acceleration"])
+        if speed > v.MAX_SPEED:
+            acceleration = action["acceleration"] = min(acceleration, 1.0 * (v.MAX_SPEED - speed))
+        elif speed < v.MIN_SPEED:
+            acceleration = action["acceleration"] = max(acceleration, 1.0 * (v.MIN_SPEED - speed))
+        beta = _arctan(1 / 2 * _tan(steering))
+        heading = v.heading
+        moved = heading + beta
+        pos = v.position
+        x = float(pos[0]) + speed * float(_cos(moved)) * dt
+        y = float(pos[1]) + speed * float(_sin(moved)) * dt
+        if v.impact is not None:
+            x = x + float(v.impact[0])
+            y = y + float(v.impact[1])
+            v.crashed = True
+            v.impact = None
+        pos[0] = x  # in place, as stock's ``position +=``: other references see it
+        pos[1] = y
+        v.heading = heading + speed * _sin(beta) / (v.LENGTH / 2) * dt
+        v.speed = speed + acceleration * dt
+        # on_state_update
+        v.lane_index = self._native.closest_lane_index(pos, v.heading)
+        v.lane = self.network.get_lane(v.lane_index)
+
+    # ------------------------------------------------------------------ road
+    def act(self) -> None:
+        """Decide the actions of each entity on the road (stock order)."""
+        for vehicle in self.vehicles:
+            kind = type(vehicle)
+            if kind is IDMVehicle:
+                self._idm_act(vehicle)
+            else:
+                vehicle.act()
+
+    def step(self, dt: float) -> None:
+        """Step the dynamics of each entity, then collisions, as ``Road.step``."""
+        for vehicle in self.vehicles:
+            kind = type(vehicle)
+            if kind is IDMVehicle:
+                vehicle.timer += dt
+                self._vehicle_step(vehicle, dt)
+            elif kind is Vehicle:
+                self._vehicle_step(vehicle, dt)
+            else:
+                vehicle.step(dt)
+        vehicles, objects = self.vehicles, self.objects
+        for i, vehicle in enumerate(vehicles):
+            p = vehicle.position
+            x, y = float(p[0]), float(p[1])
+            reach = vehicle.diagonal
+            ahead = vehicle.speed * dt
+            for other in vehicles[i + 1:]:
+                q = other.position
+                d0 = float(q[0]) - x
+                d1 = float(q[1]) - y
+                # RoadObject._is_colliding's pre-check, computed as stock computes it
+                if math.sqrt(d0 * d0 + d1 * d1) > (reach + other.diagonal) / 2 + ahead:
+                    continue
+                vehicle.handle_collisions(other, dt)
+            for other in objects:
+                vehicle.handle_collisions(other, dt)
+
+
+class NativeRoad(NativeRoadMixin, Road):
+    """highway-env's ``Road`` with the native simulation."""
+
+
+class NativeIndexedRoad(NativeRoadMixin, IndexedRoad):
+    """fast_lanes' ``IndexedRoad`` with the native simulation."""
+
+
+#: The road classes :func:`install_native` switches, and what to.
+NATIVE_ROADS: dict[type, type] = {Road: NativeRoad, IndexedRoad: NativeIndexedRoad}
+
+
+def install_native(road: Any) -> bool:
+    """Switch ``road`` to the native simulation; return whether it was switched.
+
+    Only a stock ``Road`` (or fast_lanes' ``IndexedRoad``) whose lanes are all
+    stock ``StraightLane``/``CircularLane`` and that records no history is
+    switched (its class is swapped in place; no state changes). Call after the
+    road and its vehicles are made (every reset makes a new road).
+    """
+    if road is None or type(road) not in NATIVE_ROADS or road.record_history:
+        return False
+    try:
+        cache = _RoadCache(road.network)
+    except ValueError:
+        return False
+    road._native = cache
+    road.__class__ = NATIVE_ROADS[type(road)]
+    return True
