@@ -87,3 +87,45 @@ def test_name_too_long_is_one_line(tmp_path, monkeypatch, args):
     assert res.exit_code == 2, res.output
     line = res.output.strip().splitlines()[-1]
     assert "255 bytes" in line and "shorter path" in line, res.output
+
+
+def test_report_out_empty_is_refused(tmp_path, monkeypatch):
+    """R09: ``report --out ''`` wrote six files into the current folder."""
+    from drivefx_core.cli.main import cli
+
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(cli, ["report", str(ROOT / "results/paper-cpu"), "--out", ""])
+    assert res.exit_code == 2 and "--out is empty" in res.output, res.output
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("flag", ["--max-envs", "--ppo-envs"])
+def test_bench_env_counts_are_bounded(flag):
+    """BN09: ``bench --max-envs 100000`` started pools of 1, 2, 3, ... processes."""
+    from drivefx_core.cli.main import cli
+
+    t0 = time.perf_counter()
+    res = CliRunner().invoke(cli, ["bench", "nature_cnn", "--quick", flag, "100000"])
+    assert res.exit_code == 2 and f"{flag} 100000 is too many" in res.output, res.output
+    assert time.perf_counter() - t0 < 30  # refused before anything is measured
+
+
+def test_bench_stopped_prints_what_it_measured(monkeypatch):
+    """BN09: Ctrl-C during bench threw every measurement away and printed compare's message."""
+    import drivefx_core.measure.bench as engine
+    from drivefx_core.cli.main import cli
+
+    def fake_env(scenario, n, steps, repeats=1):
+        if n == 2:
+            raise KeyboardInterrupt
+        return {"n_envs": n, "vec_env": "DummyVecEnv", "steps_per_s": 123.4}
+
+    monkeypatch.setattr(engine, "env_throughput", fake_env)
+    monkeypatch.setattr(engine, "bench_extractor", lambda *a, **k: {
+        "extractor": "nature_cnn", "speed_label": "fp32", "params": 1, "flops": 1, "latency_ms": 1.0,
+        "train_obs_per_s": 1.0})
+    monkeypatch.setattr(engine, "resolve_speed", lambda *a, **k: {})
+    res = CliRunner().invoke(cli, ["bench", "nature_cnn", "--no-ppo", "--no-memory", "--max-envs", "3"])
+    assert res.exit_code == 130, res.output
+    assert "123.4" in res.output  # the x1 measurement is shown
+    assert "finished trials" not in res.output and "measurements taken so far" in res.output

@@ -39,6 +39,30 @@ def _check_out_file(out: str) -> None:
         raise ConfigError(f"--out {out!r}: folder {str(folder)!r} is not writable; pick another path.")
 
 
+#: the most envs bench starts at once: compare's limit for train.n_envs (config.TRAIN_SEED_STRIDE)
+MAX_BENCH_ENVS = 1000
+
+
+def _check_env_counts(scenario: str, *, max_envs: int | None, ppo_envs: int | None) -> None:
+    """``--max-envs``/``--ppo-envs``: each is a pool of worker processes, bounded like compare's.
+
+    ``--max-envs 100000`` would start pools of 1, 2, ... 100000 processes; refused here,
+    before anything is measured, by the same limit and memory estimate as ``train.n_envs``.
+    """
+    from drivefx_core.measure.bench import scenario_obs_shape
+    from drivefx_core.memory import ENV_WORKER_BYTES, check_fits, env_bytes
+
+    for flag, n in (("--max-envs", max_envs), ("--ppo-envs", ppo_envs)):
+        if n is None or n < 1:
+            continue  # absent, or refused by run_bench as not positive
+        if n > MAX_BENCH_ENVS:
+            raise ConfigError(f"{flag} {n} is too many: each env is a worker process and bench "
+                              f"allows at most {MAX_BENCH_ENVS}; pass a smaller {flag} (default: "
+                              "the CPU cores).")
+        check_fits(f"{flag} {n}", n * (ENV_WORKER_BYTES + env_bytes(scenario_obs_shape(scenario))),
+                   f"pass a smaller {flag}")
+
+
 def print_tables(result: dict[str, Any], console: Console) -> None:
     m = result["machine"]
     console.print(
@@ -112,14 +136,26 @@ def bench_command(names, scenario, device, precision, channels_last, compile_, f
     err = Console(stderr=True)
     if out:  # checked before measuring: a bad path must not lose the whole benchmark
         _check_out_file(out)
-    result = run_bench(
-        tuple(names), scenario=scenario, device=device, precision=precision,
-        channels_last=CHANNELS_LAST[channels_last], compile=compile_,
-        fused_adam=CHANNELS_LAST[fused_adam], threads=threads, repeats=repeats,
-        quick=quick, env=not no_env, ppo=not no_ppo, memory=not no_memory, max_envs=max_envs,
-        ppo_envs=ppo_envs, ppo_rollout=ppo_rollout,
-        log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")),
-    )
+    _check_env_counts(scenario, max_envs=max_envs if not no_env else None,
+                      ppo_envs=ppo_envs if not no_ppo else None)
+    result: dict[str, Any] = {}
+    try:
+        run_bench(
+            tuple(names), scenario=scenario, device=device, precision=precision,
+            channels_last=CHANNELS_LAST[channels_last], compile=compile_,
+            fused_adam=CHANNELS_LAST[fused_adam], threads=threads, repeats=repeats,
+            quick=quick, env=not no_env, ppo=not no_ppo, memory=not no_memory, max_envs=max_envs,
+            ppo_envs=ppo_envs, ppo_rollout=ppo_rollout,
+            log=None if as_json else (lambda msg: err.print(f"[dim]{msg}[/dim]")),
+            into=result,
+        )
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: what was measured is still worth showing
+        if result.get("extractors") or result.get("env") or result.get("ppo"):
+            if as_json:
+                click.echo(json.dumps(result | {"interrupted": True}, indent=2))
+            else:
+                print_tables(result, Console())
+        raise
     text = json.dumps(result, indent=2)
     if out:
         try:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from drivefx_core.cli.common import positive_int
+from drivefx_core.errors import ConfigError
 
 
 @click.command("report")
@@ -25,6 +26,9 @@ def report_command(study, out, no_media, reps):
     from drivefx_core.report import build_report
     from drivefx_core.report.stats import DEFAULT_REPS
 
+    if out is not None and not out.strip():  # '' would mean the current folder: six files land there
+        raise ConfigError("--out is empty; pass a folder for the report, or leave --out out for "
+                          "STUDY/report.")
     n = positive_int(reps, "--reps") or DEFAULT_REPS
     rep = build_report(study, out, media=not no_media, reps=n,
                        log=lambda msg: click.echo(f"  {msg}", err=True))

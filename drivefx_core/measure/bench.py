@@ -492,8 +492,13 @@ def run_bench(
     ppo_envs: int = 1,
     ppo_rollout: int | None = None,
     log=None,
+    into: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Everything ``drivefx bench`` measures, as a JSON-able dict (arguments checked first)."""
+    """Everything ``drivefx bench`` measures, as a JSON-able dict (arguments checked first).
+
+    ``into``: a dict filled as the measurements come in, so a caller stopped by Ctrl-C
+    still has the ones taken so far.
+    """
     # -- validate everything before measuring anything
     extractors = resolve_names(names)
     scenario = get_scenario(scenario).name
@@ -526,6 +531,9 @@ def run_bench(
         "env": [],
         "ppo": [],
     }
+    if into is not None:
+        into.update(result)
+        result = into
     speeds: dict[str, dict[str, Any]] = {}
     for name in extractors:
         log(f"extractor {name} ...")
