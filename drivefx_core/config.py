@@ -181,9 +181,52 @@ def parse_value(text: str) -> Any:
     except tomllib.TOMLDecodeError:
         pass
     try:
-        return yaml.safe_load(text)
+        value = yaml.safe_load(text)
     except yaml.YAMLError:
         return text
+    check_expanded_size(value, f"--set value {text[:40]!r}")
+    return value
+
+
+#: values a config may hold once YAML aliases are expanded; drivefx's own configs hold
+#: under 200, and a 2 KB file of nested anchors expands to millions (an "alias bomb")
+MAX_CONFIG_VALUES = 100_000
+
+
+def check_expanded_size(data: Any, source: str) -> None:
+    """Refuse data that YAML aliases make huge or circular, before anything copies it.
+
+    ``yaml.safe_load`` keeps an alias as a shared object, so parsing is quick; it is
+    ``deepcopy``, JSON and fingerprints that expand it. Sizes are counted once per
+    shared object (memoised by ``id``), so the check itself stays quick.
+    """
+    sizes: dict[int, int] = {}
+    open_: set[int] = set()
+
+    def size(obj: Any) -> int:
+        if not isinstance(obj, dict | list):
+            return 1
+        key = id(obj)
+        if key in sizes:
+            return sizes[key]
+        if key in open_:
+            raise ConfigError(f"{source} refers to itself (a YAML alias inside its own anchor); "
+                              "write the values out instead.")
+        open_.add(key)
+        items = obj.values() if isinstance(obj, dict) else obj
+        total = 1
+        for item in items:
+            total += size(item)
+            if total > MAX_CONFIG_VALUES:
+                raise ConfigError(
+                    f"{source} expands to over {MAX_CONFIG_VALUES:,} values (YAML anchors and "
+                    "aliases nested in each other); a config needs a few hundred: write the values "
+                    "out, with fewer aliases.")
+        open_.discard(key)
+        sizes[key] = total
+        return total
+
+    size(data)
 
 
 def _split_key(key: str) -> list[str]:
@@ -285,6 +328,20 @@ def load_file(path: str | os.PathLike) -> dict[str, Any]:
         return {}
     if not isinstance(data, dict):
         raise ConfigError(f"config file {str(p)!r} must hold a table of sections, got {type(data).__name__}.")
+    check_expanded_size(data, f"config file {str(p)!r}")
+    return data
+
+
+def load_files(paths: Sequence[str | os.PathLike]) -> dict[str, Any]:
+    """Config files merged in the order given (``--config base.toml --config fast.toml``).
+
+    A later file's keys replace an earlier one's; tables merge key by key, as ``--set``
+    merges over a file. Each file is checked as it is merged, so an error names it.
+    """
+    data: dict[str, Any] = {}
+    for path in paths:
+        data = deep_merge(data, load_file(path))
+        Config.from_dict(data, source=f"config file {str(path)!r}")
     return data
 
 

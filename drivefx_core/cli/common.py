@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import click
 
+from drivefx_core.errors import ConfigError
 from drivefx_core.numbers import not_positive_int
+
+CONFIG_HELP = ("TOML or YAML config file (e.g. configs/paper.toml); repeatable: files merge in order, "
+               "a later file's keys win.")
 
 
 def positive_int(value: str | None, what: str) -> int | None:
@@ -34,3 +39,15 @@ def console():
 def echo_notices(notices: Sequence[str]) -> None:
     for n in notices:
         click.echo(f"Notice: {n}")
+
+
+def config_source(paths: Sequence[str]) -> str | dict[str, Any] | None:
+    """``--config`` given once, several times (merged in order, as documented) or not at all."""
+    for p in paths:
+        if not str(p).strip():
+            raise ConfigError("--config is empty; pass a TOML or YAML file, e.g. --config configs/smoke.toml.")
+    if len(paths) <= 1:
+        return paths[0] if paths else None
+    from drivefx_core.config import load_files
+
+    return load_files(paths)

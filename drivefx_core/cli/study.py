@@ -12,8 +12,9 @@ from typing import Any
 
 import click
 
-from drivefx_core.cli.common import console, echo_notices, positive_int
+from drivefx_core.cli.common import CONFIG_HELP, config_source, console, echo_notices, positive_int
 from drivefx_core.errors import ConfigError, DrivefxError
+from drivefx_core.trialfolder import ERROR_FILE, EVALUATION_FILE
 
 _SET_HELP = "Override one config key, e.g. --set ppo.learning_rate=1e-4 (repeatable; docs/configuration.md)."
 
@@ -35,7 +36,7 @@ def _result_line(res) -> str:
     where = f"{res.label} seed {res.seed}"
     if res.state != "done":
         word = {"interrupted": "STOPPED", "damaged": "DAMAGED"}.get(res.state, "FAILED")
-        see = f" (see {res.out}/error.txt)" if os.path.isfile(os.path.join(res.out, "error.txt")) \
+        see = f" (see {res.out}/{ERROR_FILE})" if os.path.isfile(os.path.join(res.out, ERROR_FILE)) \
             and res.state == "failed" else ""
         return f"  {word:<7} {where}: {res.error}{see}"
     ev = res.evaluation or {}
@@ -57,7 +58,7 @@ def _result_line(res) -> str:
 @click.option("--steps", metavar="N", help="Training steps (train.steps).")
 @click.option("--seed", metavar="K", help="Trial seed in [0, 999] (default 0).")
 @click.option("--out", metavar="DIR", help="Trial folder (default runs/<extractor>_seed<K>).")
-@click.option("--config", "config_file", metavar="FILE", help="TOML or YAML config file.")
+@click.option("--config", "config_file", metavar="FILE", multiple=True, help=CONFIG_HELP)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=_SET_HELP)
 @click.option("--progress/--no-progress", default=True, help="Rich progress bar (on a terminal).")
 def train_command(extractor, scenario, steps, seed, out, config_file, sets, progress):
@@ -67,7 +68,7 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 
     spec = plan_train(
         extractor, steps=positive_int(steps, "--steps"), seed=_seed(seed), scenario=scenario, out=out,
-        config=config_file, sets=sets, command=sys.argv, progress=progress,
+        config=config_source(config_file), sets=sets, command=sys.argv, progress=progress,
     )
     echo_notices(spec.notices)
     from drivefx_core.integrity import check_trial
@@ -87,7 +88,7 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
         raise DrivefxError(
             f"trial {spec.out} failed: {res.error}; details in {spec.out}/error.txt, rerun to resume."
         )
-    click.echo(f"Evaluation: {spec.out}/evaluation.json")
+    click.echo(f"Evaluation: {spec.out}/{EVALUATION_FILE}")
 
 
 @click.command("compare")
@@ -98,7 +99,7 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 @click.option("--out", metavar="DIR", help="Study folder (default studies/<scenario>_<steps>).")
 @click.option("--pretrained", is_flag=True, default=None,
               help="Pretrained variants where weights exist (paper Fig. 7); sam_msnet has none.")
-@click.option("--config", "config_file", metavar="FILE", help="TOML or YAML config file (e.g. configs/paper.toml).")
+@click.option("--config", "config_file", metavar="FILE", multiple=True, help=CONFIG_HELP)
 @click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help=_SET_HELP)
 @click.option("--progress/--no-progress", default=True, help="Rich progress bar (on a terminal).")
 @click.option("--executor", "executor_name", default="local", metavar="local|ray",
@@ -136,7 +137,7 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
                                       positive_int(jobs, "--jobs"))
     plan = plan_study(
         list(extractors) or None, steps=positive_int(steps, "--steps"), seeds=positive_int(seeds, "--seeds"),
-        scenario=scenario, out=out, config=config_file, sets=sets, pretrained=pretrained,
+        scenario=scenario, out=out, config=config_source(config_file), sets=sets, pretrained=pretrained,
         command=sys.argv, progress=progress, jobs=jobs,
     )
     if executor_name.strip().lower() == "local":  # trials run here (a Ray worker checks its own)

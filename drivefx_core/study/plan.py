@@ -31,7 +31,7 @@ from drivefx_core.study.folders import check_out_arg, check_out_dir, default_stu
 from drivefx_core.study.record import Arm, StudyPlan, recorded_speed_decisions
 from drivefx_core.study.resume import check_existing_study
 from drivefx_core.study.settings import ConfigSource, build_config, study_settings
-from drivefx_core.study.validate import check_memory, validate_extractor
+from drivefx_core.study.validate import _check_option_names, check_memory, validate_extractor
 from drivefx_core.trial import (
     TrialSpec,
     arm_folder,
@@ -84,11 +84,14 @@ def plan_study(
     for n in cfg.extractors:
         if n not in names:
             try:
-                registry.get(n)
+                spec = registry.get(n)
             except DrivefxError:
                 raise ConfigError(
                     f"extractors.{n}: unknown extractor {n!r}.{did_you_mean(n, registry.names())}"
                 ) from None
+            # not in this run, so never built: its option names are checked now (T24), not
+            # when it joins a later run (its values need a build, and are checked then)
+            _check_option_names(spec.name, cfg.extractors[n])
     obs_space = observation_space(cfg)
     check_memory(cfg, obs_space, trials=len(names) * cfg.study.seeds)
     if out is None:
