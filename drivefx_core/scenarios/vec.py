@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
 from typing import Any
@@ -69,8 +70,60 @@ def make_vec_env(
         )
         for i in range(n_envs)
     ]
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     if n_envs == 1:
         return DummyVecEnv(env_fns)
-    return SubprocVecEnv(env_fns, start_method=start_method)
+    return _bounded_subproc_vec_env()(env_fns, start_method=start_method)
+
+
+#: seconds close() waits for SubprocVecEnv workers before it terminates them
+CLOSE_DEADLINE_S = 5.0
+
+
+@functools.cache
+def _bounded_subproc_vec_env() -> type:
+    """SB3's ``SubprocVecEnv`` whose ``close()`` is bounded (a stop never hangs in it).
+
+    SB3's ``close()`` waits without a limit: for each worker's pending reply when a step
+    was in flight, then for each worker to exit. A stop signal that lands inside
+    ``step_wait`` between two workers' replies leaves ``waiting`` set with one reply
+    already read, so that wait never ends (SG08: 2 of 7 SIGTERMs hung until SIGKILL).
+    Here every wait shares one deadline, and workers still alive after it are terminated.
+    """
+    import multiprocessing.connection as mpc
+    import time
+
+    from stable_baselines3.common.vec_env import SubprocVecEnv
+
+    class BoundedSubprocVecEnv(SubprocVecEnv):
+        def close(self) -> None:
+            if self.closed:
+                return
+            deadline = time.monotonic() + CLOSE_DEADLINE_S
+            left = lambda: max(0.0, deadline - time.monotonic())  # noqa: E731
+            if self.waiting:  # drain the replies that arrive in time; a reply read already never does
+                pending = list(self.remotes)
+                while pending and left() > 0:
+                    for remote in mpc.wait(pending, timeout=left()):
+                        pending.remove(remote)
+                        with contextlib.suppress(EOFError, OSError):
+                            remote.recv()
+                self.waiting = False
+            for remote in self.remotes:
+                with contextlib.suppress(OSError):  # a worker already gone: its pipe is broken
+                    remote.send(("close", None))
+            for process in self.processes:
+                process.join(left())
+            for process in self.processes:
+                if process.is_alive():
+                    process.terminate()
+                    process.join(1.0)
+                    if process.is_alive():
+                        process.kill()
+                        process.join(1.0)
+            for remote in self.remotes:
+                remote.close()
+            self.closed = True
+
+    return BoundedSubprocVecEnv
