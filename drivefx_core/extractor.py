@@ -18,6 +18,7 @@ from typing import Any
 import gymnasium as gym
 
 import drivefx_core.speed as speed
+from drivefx_core.errors import ConfigError
 from drivefx_core.model.extractor import (
     MAX_CHANNELS,
     MIN_IMAGE_SIZE,
@@ -69,6 +70,15 @@ class DrivefxExtractor(ConcreteExtractor):
         ):
             return self.resolve_speed()
         return self._speed_settings
+
+    def forward(self, observations: Any) -> Any:
+        if self._needs_calibration and self.needs_calibration:
+            raise ConfigError(
+                f"extractor {self.spec_name!r} has norm='calibrate' but its BatchNorm statistics "
+                "were never estimated (it would see every frame alike); call "
+                "drivefx_core.calibrate_norm(model) after building the model, or pass another norm."
+            )
+        return super().forward(observations)
 
     def resolve_speed(self, device: Any = None, *, fused_adam: bool = False) -> dict[str, Any]:
         """Resolve the speed options for ``device`` (default: where the parameters are).
@@ -128,6 +138,48 @@ def policy_kwargs(
     return out
 
 
+#: Frames :func:`calibrate_norm` estimates BatchNorm statistics from, by default.
+CALIBRATION_FRAMES: int = 256
+
+
+def calibrate_norm(
+    model: Any,
+    frames: Any = None,
+    *,
+    scenario: str = "paper",
+    seed: int = 0,
+    n: int = CALIBRATION_FRAMES,
+    **env_options: Any,
+) -> int:
+    """Estimate the BatchNorm statistics of a ``norm="calibrate"`` extractor, then freeze them.
+
+    ``model``: an SB3 algorithm (``PPO``), its policy, or a :class:`DrivefxExtractor`;
+    call it once, right after building the model (SB3's ``ortho_init`` re-initialises
+    the weights the statistics describe). ``frames``: uint8 observations ``(N, C, H, W)``;
+    default ``n`` frames of ``scenario`` with ``env_options`` (``stack_size``,
+    ``config``: the env the model trains on) under small random steering
+    (:func:`drivefx_core.scenarios.frames.sample_frames`, env seeds apart from
+    training and evaluation). Returns the number of BatchNorm layers calibrated (0 for
+    a backbone without BatchNorm, a pretrained one, or another ``norm``).
+    """
+    extractors = _drivefx_extractors(model)
+    if not any(e.needs_calibration for e in extractors):
+        return 0
+    if frames is None:
+        from drivefx_core.scenarios.frames import sample_frames
+
+        frames = sample_frames(scenario, n, seed, **env_options)
+    return sum(e.calibrate_norm(frames) for e in extractors)
+
+
+def _drivefx_extractors(model: Any) -> list[DrivefxExtractor]:
+    policy = getattr(model, "policy", model)
+    if isinstance(policy, DrivefxExtractor):
+        return [policy]
+    found = {id(m): m for m in policy.modules() if isinstance(m, DrivefxExtractor)}
+    return list(found.values())
+
+
 def build_extractor(
     extractor: str,
     observation_space: gym.spaces.Box | None = None,
@@ -148,6 +200,7 @@ __all__ = [
     "DrivefxExtractor",
     "FeatureFlatten",
     "build_extractor",
+    "calibrate_norm",
     "check_image_space",
     "loading_saved_model",
     "policy_kwargs",

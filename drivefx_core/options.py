@@ -25,7 +25,7 @@ PAPER_OBS_SHAPE: tuple[int, int, int] = (1, 150, 150)
 #: (SB3 would give NatureCNN linear heads ([]) and every other extractor [64, 64]).
 DEFAULT_HEAD: tuple[int, ...] = (64, 64)
 
-NORM_MODES: tuple[str, ...] = ("freeze", "train", "group")
+NORM_MODES: tuple[str, ...] = ("calibrate", "freeze", "train", "group")
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "auto")
 CHANNELS_LAST_VALUES: tuple[Any, ...] = (False, True, "auto")
 FUSED_ADAM_VALUES: tuple[Any, ...] = (False, True, "auto")
@@ -98,7 +98,8 @@ CORE_OPTION_TABLE: tuple[CoreOption, ...] = (
     CoreOption("pretrained", False, "load pretrained weights (refused for extractors without; "
                "prefer `--pretrained`)", config_field=True),
     CoreOption("weights", None, "explicit local weights file (implies pretrained)", config_field=True),
-    CoreOption("norm", "freeze", "BatchNorm handling: `freeze`, `train` or `group`", _norm,
+    CoreOption("norm", "calibrate", "BatchNorm handling: `calibrate` (statistics from the scenario's "
+               "frames at initialisation, then frozen), `freeze`, `train` or `group`", _norm,
                config_field=True),
     CoreOption("resize", False, "resize frames to the backbone's native size first", config_field=True),
     CoreOption("precision", "fp32", "speed option: `fp32`, `bf16` (autocast in the extractor) or "

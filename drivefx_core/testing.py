@@ -30,7 +30,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.envs import FakeImageEnv
 
-from drivefx_core.extractor import DrivefxExtractor, loading_saved_model, policy_kwargs
+from drivefx_core.extractor import DrivefxExtractor, calibrate_norm, loading_saved_model, policy_kwargs
 from drivefx_core.options import PAPER_OBS_SHAPE
 from drivefx_core.registry import get_registry
 from drivefx_core.spec import ExtractorSpec
@@ -86,7 +86,9 @@ def _fail(name: str, check: str, why: str) -> AssertionError:
 def _check_forward(name: str, shape, features_dim: int, kwargs: dict[str, Any]) -> None:
     torch.manual_seed(0)
     ext = DrivefxExtractor(_space(shape), extractor=name, features_dim=features_dim, **kwargs)
-    x = torch.as_tensor(np.stack([_space(shape).sample() for _ in range(3)])).float() / 255.0
+    raw = np.stack([_space(shape).sample() for _ in range(3)])
+    calibrate_norm(ext, raw)  # norm=calibrate (the default): statistics first, as a trial does
+    x = torch.as_tensor(raw).float() / 255.0
     ext.train()
     out = ext(x)
     if tuple(out.shape) != (3, features_dim):
@@ -118,6 +120,7 @@ def _check_ppo(name: str, features_dim: int, kwargs: dict[str, Any], workdir: Pa
         "CnnPolicy", env, n_steps=32, batch_size=16, n_epochs=1, seed=0, device="cpu",
         policy_kwargs=policy_kwargs(name, features_dim=features_dim, **kwargs),
     )
+    calibrate_norm(model, np.stack([env.observation_space.sample() for _ in range(16)]))
     model.learn(total_timesteps=32)
     if model.num_timesteps < 32:
         raise _fail(name, "PPO learn", f"stopped at {model.num_timesteps} steps")

@@ -52,7 +52,12 @@ from drivefx_core.errors import (
     error_line,
 )
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
-from drivefx_core.extractor import DrivefxExtractor, loading_saved_model, policy_kwargs
+from drivefx_core.extractor import (
+    DrivefxExtractor,
+    calibrate_norm,
+    loading_saved_model,
+    policy_kwargs,
+)
 from drivefx_core.integrity import (
     check_trial,
     move_aside,
@@ -629,6 +634,10 @@ class _TrialRun:
             pk["log_std_init"] = cfg.policy.log_std_init
         model = PPO("CnnPolicy", vec_env, policy_kwargs=pk, seed=spec.seed, verbose=0, **cfg.ppo_kwargs())
         vec_env.seed(env_seed)  # PPO(seed=...) re-seeded the envs with seed + i
+        # norm=calibrate: BatchNorm statistics from this scenario's frames, after ortho_init
+        # (own env and RNG: the training envs and the global RNGs are untouched)
+        calibrate_norm(model, scenario=self.scenario, seed=spec.seed,
+                       **env_options(cfg.env.stack_size, cfg.env.config))
         return model, None, 0.0
 
     def run(self) -> TrialResult:
@@ -707,6 +716,7 @@ class _TrialRun:
                           else " from scratch (no readable checkpoint)")
         self.prepare_logs(resumed_from)
         if resumed_from is None:  # the step-0 network: the untrained baseline of this seed
+            self.write_status(signal=self.measure_signal(model))
             self.evaluate_untrained(model, self.eval_env)
         self.clock = clock = Clock(before)
         self.write_status(phase="training", resumed_from=resumed_from,
@@ -730,6 +740,15 @@ class _TrialRun:
                           train_seconds=round(train_seconds, 3),
                           periodic_eval_seconds=round(clock.eval_seconds, 3))
         return model, train_seconds
+
+    def measure_signal(self, model: Any) -> dict[str, Any]:
+        """The signal check's numbers on this trial's own step-0 network (on a copy of it)."""
+        from drivefx_core.signalcheck import measure_signal, scenario_frames
+
+        frames = scenario_frames(self.scenario, env_options(self.cfg.env.stack_size, self.cfg.env.config),
+                                 seed=self.spec.seed)
+        return measure_signal(self.spec.extractor, frames, policy=model.policy,
+                              scenario=self.scenario).to_dict()
 
     def speed_record(self, model: Any) -> dict[str, Any]:
         """What the speed options resolved to: they change numerics, so every attempt records them."""

@@ -10,7 +10,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.envs import FakeImageEnv
 from torch import nn
 
-from drivefx_core import build_extractor, policy_kwargs
+from drivefx_core import build_extractor, calibrate_norm, policy_kwargs
 from drivefx_core.errors import ConfigError, ObservationSpaceError, UnknownExtractorError
 from tests.conftest import assert_one_line_error, run_cli
 
@@ -73,14 +73,39 @@ def _bn(module: nn.Module) -> list[nn.BatchNorm2d]:
     return [m for m in module.modules() if isinstance(m, nn.BatchNorm2d)]
 
 
-def test_batchnorm_freeze_is_the_default_and_survives_train():
-    ext = build_extractor("resnet18")
+def test_batchnorm_freeze_survives_train():
+    ext = build_extractor("resnet18", norm="freeze")
     ext.train()
     assert ext.norm == "freeze"
     assert _bn(ext) and all(not m.training for m in _bn(ext))
     before = _bn(ext)[0].running_mean.clone()
     ext(torch.rand(4, 1, 150, 150))
     assert torch.equal(before, _bn(ext)[0].running_mean)  # statistics do not drift
+
+
+def test_calibrate_is_the_default_estimates_statistics_once_then_freezes_them():
+    ext = build_extractor("resnet18")
+    assert ext.norm == "calibrate" and ext.needs_calibration
+    with pytest.raises(ConfigError, match="calibrate_norm"):
+        ext(torch.rand(2, 1, 150, 150))  # uncalibrated: refused, never silently blind
+    frames = (torch.rand(8, 1, 150, 150) * 255).to(torch.uint8).numpy()
+    assert calibrate_norm(ext, frames) == len(_bn(ext))
+    assert not ext.needs_calibration
+    first = _bn(ext)[0]
+    assert not torch.equal(first.running_var, torch.ones_like(first.running_var))
+    ext.train()
+    assert all(not m.training for m in _bn(ext))  # frozen: acting and learning see one function
+    before = first.running_mean.clone()
+    ext(torch.rand(4, 1, 150, 150))
+    assert torch.equal(before, first.running_mean)
+    assert calibrate_norm(ext, frames) == 0  # once only
+    assert int(ext.state_dict()["norm_calibrated"]) == 1  # saved with the model
+
+
+def test_calibrate_is_a_no_op_without_batchnorm_or_with_pretrained_statistics():
+    ext = build_extractor("nature_cnn")
+    assert not ext.needs_calibration and "norm_calibrated" not in ext.state_dict()
+    ext(torch.rand(2, 1, 150, 150))
 
 
 def test_batchnorm_train_and_group_modes():

@@ -119,8 +119,11 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
 @click.option("--robustness", is_flag=True, default=False, expose_value=False,
               callback=lambda ctx, _param, value: ctx.meta.__setitem__("drivefx.robustness", value),
               help="Then run drivefx robustness on the study (every arm x condition; docs/robustness.md).")
+@click.option("--allow-blind", "allow_blind", multiple=True, metavar="NAME",
+              help="Train NAME even if the signal check finds it blind or dead at initialisation "
+                   "(repeatable; 'all'; docs/extractors.md, \"The signal check\").")
 def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_file, sets, progress,
-                    executor_name, jobs, address, cpus_per_trial, gpus_per_trial):
+                    executor_name, jobs, address, cpus_per_trial, gpus_per_trial, allow_blind):
     """Train and evaluate every EXTRACTOR x seed, then summarise (default: the paper's four).
 
     Rerunning the same command skips finished trials and resumes the others.
@@ -138,7 +141,7 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
     plan = plan_study(
         list(extractors) or None, steps=positive_int(steps, "--steps"), seeds=positive_int(seeds, "--seeds"),
         scenario=scenario, out=out, config=config_source(config_file), sets=sets, pretrained=pretrained,
-        command=sys.argv, progress=progress, jobs=jobs,
+        command=sys.argv, progress=progress, jobs=jobs, allow_blind=allow_blind,
     )
     if executor_name.strip().lower() == "local":  # trials run here (a Ray worker checks its own)
         from drivefx_core.config import check_device

@@ -24,7 +24,13 @@ from torch import nn
 
 from drivefx_core.errors import ConfigError, ObservationSpaceError, did_you_mean
 from drivefx_core.model.adapters import InputAdapter
-from drivefx_core.model.norm import batchnorm_to_groupnorm, keep_batchnorm_in_eval
+from drivefx_core.model.norm import (
+    LEGACY_NORM,
+    batchnorm_to_groupnorm,
+    calibrate_batchnorm,
+    has_batchnorm,
+    keep_batchnorm_in_eval,
+)
 from drivefx_core.model.weights import load_pretrained, locate_weights
 from drivefx_core.options import (
     CORE_OPTIONS,
@@ -150,7 +156,9 @@ class ConcreteExtractor(BaseFeaturesExtractor):
     :param features_dim: size of the features handed to the policy and value heads.
     :param pretrained: load the spec's pretrained weights (never downloaded; see ``weights``).
     :param weights: explicit local weights file (safetensors or torch state dict); implies pretrained.
-    :param norm: BatchNorm handling, ``freeze`` | ``train`` | ``group`` (see :mod:`drivefx_core.model.norm`).
+    :param norm: BatchNorm handling, ``calibrate`` | ``freeze`` | ``train`` | ``group`` (see
+        :mod:`drivefx_core.model.norm`); ``None``: the default, or, for a saved model that
+        recorded none, the default it was trained with (``freeze``).
     :param resize: resize frames to the backbone's native size first.
     :param precision: ``fp32`` (default) | ``bf16`` (autocast in the extractor, fp32 output).
     :param channels_last: ``False`` (default) | ``True`` (NHWC weights and input).
@@ -173,7 +181,7 @@ class ConcreteExtractor(BaseFeaturesExtractor):
         features_dim: int = DEFAULT_FEATURES_DIM,
         pretrained: bool = False,
         weights: str | os.PathLike | None = None,
-        norm: str = default("norm"),
+        norm: str | None = None,
         resize: bool = default("resize"),
         precision: str = default("precision"),
         channels_last: bool | str = default("channels_last"),
@@ -181,6 +189,8 @@ class ConcreteExtractor(BaseFeaturesExtractor):
         **options: Any,
     ) -> None:
         spec = get_registry().get(extractor)
+        if norm is None:  # a model saved before norm was always recorded ran the default then
+            norm = LEGACY_NORM if _loading_saved_model.get() else default("norm")
         c, h, w = check_image_space(observation_space, f"extractor {spec.name!r}")
         factory_opts = split_options(
             spec,
@@ -203,6 +213,13 @@ class ConcreteExtractor(BaseFeaturesExtractor):
             self.weights_file = str(path)
         if norm == "group":
             batchnorm_to_groupnorm(self.backbone)
+        # norm=calibrate: statistics from real frames after SB3's initialisation
+        # (calibrate_norm); pretrained backbones keep ImageNet's, so need none
+        self._needs_calibration = (norm == "calibrate" and not self.pretrained
+                                   and has_batchnorm(self.backbone))
+        if self._needs_calibration:
+            # saved with the model: a checkpoint or model.zip reloads calibrated
+            self.register_buffer("norm_calibrated", torch.zeros((), dtype=torch.uint8))
         self.flatten = FeatureFlatten()
         with torch.no_grad():
             was_training = self.backbone.training
@@ -312,9 +329,40 @@ class ConcreteExtractor(BaseFeaturesExtractor):
 
     def train(self, mode: bool = True) -> ConcreteExtractor:
         super().train(mode)
-        if self.norm == "freeze":
+        if self.norm in ("freeze", "calibrate"):
             keep_batchnorm_in_eval(self.backbone)
         return self
+
+    @property
+    def needs_calibration(self) -> bool:
+        """``norm="calibrate"`` with BatchNorm statistics not estimated yet (:meth:`calibrate_norm`)."""
+        return self._needs_calibration and not bool(self.norm_calibrated)
+
+    def calibrate_norm(self, frames: Any, batch_size: int = 64) -> int:
+        """Estimate the backbone's BatchNorm statistics from ``frames`` (``norm="calibrate"``).
+
+        ``frames``: uint8 observations ``(N, C, H, W)`` as the env gives them (e.g.
+        :func:`drivefx_core.scenarios.frames.sample_frames`). Call it after SB3 built
+        the policy (its ``ortho_init`` re-initialises the weights the statistics are
+        of). A no-op returning 0 unless :attr:`needs_calibration`; else the number
+        of BatchNorm layers calibrated. The statistics are then frozen.
+        """
+        if not self.needs_calibration:
+            return 0
+        device = next(self.parameters()).device
+        x = torch.tensor(np.asarray(frames))  # a copy: sampled frames are read-only
+        if x.dim() != 4 or tuple(x.shape[1:]) != tuple(self.obs_shape):
+            raise ConfigError(
+                f"extractor {self.spec_name!r}: calibration frames must be (N, *{tuple(self.obs_shape)}), "
+                f"got {tuple(x.shape)}; pass observations of the env the model trains on."
+            )
+        with torch.no_grad():
+            batches = [self.adapter(x[i:i + batch_size].to(device).float() / 255.0)
+                       for i in range(0, len(x), batch_size)]
+        n = calibrate_batchnorm(self.backbone, batches)
+        self.norm_calibrated.fill_(1)
+        self.train(self.training)  # frozen again
+        return n
 
     def apply(self, fn):  # noqa: ANN001 - nn.Module signature
         if getattr(self, "_channels_last_applied", False):

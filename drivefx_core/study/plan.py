@@ -31,7 +31,13 @@ from drivefx_core.study.folders import check_out_arg, check_out_dir, default_stu
 from drivefx_core.study.record import Arm, StudyPlan, recorded_speed_decisions
 from drivefx_core.study.resume import check_existing_study
 from drivefx_core.study.settings import ConfigSource, build_config, study_settings
-from drivefx_core.study.validate import _check_option_names, check_memory, validate_extractor
+from drivefx_core.study.validate import (
+    _check_option_names,
+    check_arm_signal,
+    check_memory,
+    validate_extractor,
+    with_norm,
+)
 from drivefx_core.trial import (
     TrialSpec,
     arm_folder,
@@ -55,8 +61,13 @@ def plan_study(
     command: Sequence[str] | None = None,
     progress: bool = False,
     jobs: int | None = None,
+    allow_blind: Sequence[str] = (),
 ) -> StudyPlan:
-    """Validate everything and list the trials; nothing trains. Raises ``DrivefxError``."""
+    """Validate everything and list the trials; nothing trains. Raises ``DrivefxError``.
+
+    Every arm must pass the signal check (it sees distinct frames and its layers get
+    gradient, :mod:`drivefx_core.signalcheck`) unless ``allow_blind`` names it.
+    """
     check_out_arg(out)
     check_positive_int(steps, "--steps", none=True)
     check_positive_int(seeds, "--seeds", none=True)
@@ -110,11 +121,12 @@ def plan_study(
             )
         pre_arg = True if (want and has) else None
         kwargs = cfg.extractor_kwargs(name, pretrained=pre_arg)
-        validate_extractor(name, kwargs, cfg, obs_space)
+        kwargs = with_norm(kwargs, validate_extractor(name, kwargs, cfg, obs_space))
         pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
         label = arm_label(name, pre)
         kwargs, decision = _concrete_speed(name, label, kwargs, cfg, obs_space, recorded.get(label), out_p)
-        arms.append(Arm(label, name, pre, arm_folder(name, pre), decision))
+        signal = check_arm_signal(name, label, kwargs, cfg, allow_blind)
+        arms.append(Arm(label, name, pre, arm_folder(name, pre), decision, signal))
         pre_args[name] = pre_arg
         arm_kwargs[name] = kwargs
     seed_list = [check_trial_seed(cfg.study.first_seed + i) for i in range(cfg.study.seeds)]
@@ -200,7 +212,7 @@ def plan_train(
     kwargs = cfg.extractor_kwargs(name)
     obs_space = observation_space(cfg)
     check_memory(cfg, obs_space)
-    validate_extractor(name, kwargs, cfg, obs_space)
+    kwargs = with_norm(kwargs, validate_extractor(name, kwargs, cfg, obs_space))
     pre = bool(kwargs.get("pretrained") or kwargs.get("weights"))
     if out is None:
         out = Path("runs") / f"{arm_folder(name, pre)}_seed{seed}"

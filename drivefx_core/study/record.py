@@ -32,6 +32,8 @@ class Arm:
     folder: str
     #: how the arm's "auto" speed options were made concrete (None: none was "auto")
     speed_decision: dict[str, Any] | None = None
+    #: the signal check at planning (:mod:`drivefx_core.signalcheck`; None: not measured)
+    signal: dict[str, Any] | None = None
 
 
 @dataclass
@@ -75,6 +77,8 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
         rec = arms.setdefault(a.label, asdict(a))
         if a.speed_decision and not rec.get("speed_decision"):
             rec["speed_decision"] = a.speed_decision
+        if a.signal is not None:  # the latest planning's measurement
+            rec["signal"] = a.signal
     trials = {(t["label"], t["seed"]): t for t in old.get("trials", [])}
     for s in plan.specs:
         trials.setdefault(

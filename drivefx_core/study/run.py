@@ -86,6 +86,7 @@ def compare(
     on_result: Callable[[TrialResult], None] | None = None,
     command: Sequence[str] | None = None,
     jobs: int | None = None,
+    allow_blind: Sequence[str] = (),
 ) -> Summary:
     """Train and evaluate every (extractor, seed) and summarise them; resumable.
 
@@ -101,12 +102,13 @@ def compare(
     :param executor: an :class:`Executor`, or ``"local"`` (default) / ``"ray"``
         (:mod:`drivefx_core.executors`; docs/scaling.md).
     :param jobs: local executor: trials at once, each in its own process (``study.jobs``; 0 = auto).
+    :param allow_blind: arms to train even if the signal check refuses them (``"all"``: every arm).
     """
     executor = resolve_executor(executor, progress)  # before planning: a missing Ray fails fast
     plan = plan_study(
         extractors, steps=steps, seeds=seeds, scenario=scenario, out=out, config=config,
         sets=sets, overrides=overrides, pretrained=pretrained,
-        command=command, progress=progress, jobs=jobs,
+        command=command, progress=progress, jobs=jobs, allow_blind=allow_blind,
     )
     if isinstance(executor, LocalExecutor):  # trials run here (a Ray worker checks its own)
         check_device(plan.config.ppo.device)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from drivefx_core.config import Config
@@ -13,13 +13,16 @@ from drivefx_core.errors import (
     did_you_mean,
     first_line,
 )
+from drivefx_core.evaluation import env_options
 from drivefx_core.extractor import (
     CORE_OPTIONS,
     DrivefxExtractor,
     loading_saved_model,
     policy_kwargs,
 )
+from drivefx_core.model.norm import has_batchnorm
 from drivefx_core.model.weights import locate_weights
+from drivefx_core.options import default
 from drivefx_core.registry import get_registry
 
 
@@ -35,11 +38,12 @@ def _check_option_names(name: str, kwargs: Mapping[str, Any]) -> None:
             )
 
 
-def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs_space: Any) -> None:
+def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs_space: Any) -> bool:
     """Everything about one extractor that can fail, checked without training.
 
     The registry name, option names (``policy_kwargs``), pretrained weights on disk,
     and one real build on the scenario's observation space (factories check values).
+    Returns whether the built backbone has BatchNorm (its ``norm`` then matters).
     """
     spec = get_registry().get(name)
     _check_option_names(spec.name, kwargs)
@@ -57,7 +61,8 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
         weights = bool(kwargs.get("pretrained") or kwargs.get("weights"))
         check_model_memory(spec.name, checked, obs_space)  # features_dim=10**9: not built for real
         with torch.no_grad(), contextlib.nullcontext() if weights else loading_saved_model():
-            DrivefxExtractor(obs_space, extractor=spec.name, **dict(kwargs))
+            built = DrivefxExtractor(obs_space, extractor=spec.name, **dict(kwargs))
+        return has_batchnorm(built.backbone) or built.norm == "group"
     except DrivefxError:
         raise
     except Exception as exc:
@@ -66,6 +71,46 @@ def validate_extractor(name: str, kwargs: Mapping[str, Any], config: Config, obs
             f"extractor {name!r} cannot be built with options {dict(kwargs)}: "
             f"{type(exc).__name__}: {first}"
         ) from None
+
+
+def with_norm(kwargs: Mapping[str, Any], batchnorm: bool) -> dict[str, Any]:
+    """``kwargs`` with the BatchNorm mode written in when it matters (a BatchNorm backbone).
+
+    Recorded in the trial's settings, so the fingerprint of a BatchNorm arm names
+    the mode it trains with, and a change of drivefx's default is a change of
+    settings, never a silent one; arms without BatchNorm keep their fingerprints.
+    """
+    out = dict(kwargs)
+    if batchnorm and "norm" not in out:
+        out["norm"] = default("norm")
+    return out
+
+
+def check_arm_signal(
+    name: str, label: str, kwargs: Mapping[str, Any], config: Config,
+    allow_blind: Sequence[str] = (),
+) -> dict[str, Any]:
+    """The signal check of one arm on its scenario's frames, before any training.
+
+    Builds the arm as PPO will (seed ``study.first_seed``), on frames of the study's
+    scenario and observation settings, and refuses it in one line if it is blind or
+    dead (:mod:`drivefx_core.signalcheck`), unless ``allow_blind`` names it (or holds
+    ``all``). Returns the measured values (``study.json`` records them per arm).
+    """
+    from drivefx_core.signalcheck import BlindExtractorError, measure_signal, scenario_frames
+
+    opts = env_options(config.env.stack_size, config.env.config)
+    seed = int(config.study.first_seed)
+    frames = scenario_frames(config.env.scenario, opts, seed=seed)
+    calib = scenario_frames(config.env.scenario, opts, seed=seed + 1)
+    report = measure_signal(name, frames, kwargs, calibration_frames=calib, scenario=config.env.scenario,
+                            net_arch=config.net_arch(), seed=seed)
+    allowed = {a for a in allow_blind}
+    if not report.passed() and not allowed & {name, label, "all"}:
+        raise BlindExtractorError(
+            f"{report.message()} Nothing was trained; to train it anyway, add --allow-blind {name}."
+        )
+    return report.to_dict()
 
 
 def check_model_memory(name: str, kwargs: Mapping[str, Any], obs_space: Any) -> None:
