@@ -35,9 +35,7 @@ from drivefx_core.errors import ConfigError, first_line
 from drivefx_core.evaluation import Evaluation, env_options, eval_seeds, evaluate
 from drivefx_core.provenance import atomic_write_json, fingerprint, now_iso, read_json
 from drivefx_core.scenarios import make_env
-
-#: A trial folder's evaluation of its untrained policy (written before training).
-UNTRAINED_FILE = "evaluation_untrained.json"
+from drivefx_core.trialfolder import UNTRAINED_FILE, TrialFolder  # noqa: F401  (re-exported)
 
 BASELINES_FILE = "baselines.json"
 BASELINES_FORMAT = 1
@@ -136,7 +134,7 @@ def evaluate_untrained(model: Any, trial_out: str | Path, config: Mapping[str, A
     ev = evaluate(model, cfg.env.scenario, seeds=eval_seeds(cfg.eval.episodes, cfg.eval.first_seed),
                   env=env, deterministic=cfg.eval.deterministic)
     record = {**ev.to_dict(), "timesteps": 0, "baseline": "untrained"}
-    atomic_write_json(Path(trial_out) / UNTRAINED_FILE, record)
+    TrialFolder(trial_out).write_untrained(record)
     return record
 
 

@@ -23,22 +23,12 @@ from drivefx_core.baselines import BASELINES_FILE
 from drivefx_core.errors import ConfigError
 from drivefx_core.provenance import atomic_write_json, now_iso, read_json
 from drivefx_core.study import EXPORT_FILE, SUMMARY_CSV, SUMMARY_MD, summarize
-from drivefx_core.trial import (
-    COMMAND_FILE,
-    CONFIG_FILE,
-    ERROR_FILE,
-    EVAL_CURVE_FILE,
-    EVALUATION_FILE,
-    PROGRESS_FILE,
-    STATUS_FILE,
-    UNTRAINED_FILE,
-    VERSIONS_FILE,
-)
+from drivefx_core.study.folders import export_source, is_export
+from drivefx_core.trialfolder import DONE, SMALL_FILES, DamagedTrialError, TrialFolder
 from drivefx_core.version import __version__
 
 STUDY_FILES = ("study.json", BASELINES_FILE)
-TRIAL_FILES = (CONFIG_FILE, VERSIONS_FILE, STATUS_FILE, COMMAND_FILE, EVALUATION_FILE, UNTRAINED_FILE,
-               EVAL_CURVE_FILE, PROGRESS_FILE, ERROR_FILE)
+TRIAL_FILES = SMALL_FILES
 REPORT_DIR = "report"
 ROBUSTNESS_DIR = "robustness"  # drivefx_core.robustness.matrix.ROBUSTNESS_DIR (not imported: a lower layer)
 ROBUSTNESS_SUFFIXES = (".json", ".csv", ".png")
@@ -67,6 +57,15 @@ def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: b
         if old is not None and old.get("settings_fingerprint") != record.get("settings_fingerprint"):
             raise ConfigError(f"export folder {str(dst)!r} holds another study (other settings); "
                               "use a new or empty folder.")
+    # what compare checks, before anything is copied: a changed evaluation.json is not published (DM14e)
+    source_of = export_source(src) if is_export(src) else None
+    for t in record.get("trials", []):
+        folder = TrialFolder(src / t["folder"])
+        if folder.read_status().get("state") == DONE:
+            try:
+                folder.open_finished(model=False, export_of=source_of)
+            except DamagedTrialError as exc:
+                raise DamagedTrialError(f"export refused: {exc}") from None
     written: list[Path] = []
 
     def copy(rel: Path) -> None:
@@ -75,6 +74,7 @@ def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: b
             shutil.copy2(src / rel, dst / rel)
             written.append(dst / rel)
 
+    _remove_stale_trials(dst, record)
     for name in STUDY_FILES:
         copy(Path(name))
     for t in record.get("trials", []):
@@ -95,6 +95,23 @@ def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: b
             if p.is_file() and p.suffix in ROBUSTNESS_SUFFIXES:
                 copy(p.relative_to(src))
     return written
+
+
+def _remove_stale_trials(dst: Path, record: dict) -> None:
+    """An earlier export's trial folders that this study does not have (X17): removed, so the
+    committed folder holds no results of another study. Only folders the old study.json listed."""
+    old = read_json(dst / "study.json")
+    if not isinstance(old, dict):
+        return
+    keep = {t.get("folder") for t in record.get("trials", [])}
+    for t in old.get("trials", []):
+        rel = t.get("folder") if isinstance(t, dict) else None
+        if not isinstance(rel, str) or rel in keep or ".." in Path(rel).parts or Path(rel).is_absolute():
+            continue
+        shutil.rmtree(dst / rel, ignore_errors=True)
+        arm = (dst / rel).parent
+        if arm != dst and arm.is_dir() and not any(arm.iterdir()):
+            arm.rmdir()
 
 
 __all__ = ["STUDY_FILES", "TRIAL_FILES", "export_study"]

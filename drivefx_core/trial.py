@@ -40,7 +40,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from drivefx_core.allocator import apply_allocator
-from drivefx_core.baselines import UNTRAINED_FILE, evaluate_untrained  # noqa: F401  (a trial file)
+from drivefx_core.baselines import evaluate_untrained
 from drivefx_core.castcache import RolloutCastCache
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, check_device, fingerprint_settings
 from drivefx_core.errors import (
@@ -57,13 +57,6 @@ from drivefx_core.extractor import (
     calibrate_norm,
     loading_saved_model,
     policy_kwargs,
-)
-from drivefx_core.integrity import (
-    check_trial,
-    move_aside,
-    rebuilt_status,
-    sha256_file,
-    usable_status,
 )
 from drivefx_core.interrupt import Interrupted, stop_on_signals
 from drivefx_core.interrupt import describe as describe_interrupt
@@ -82,19 +75,28 @@ from drivefx_core.provenance import (
     versions,
 )
 from drivefx_core.scenarios import make_env, make_vec_env
+from drivefx_core.trialfolder import (  # noqa: F401  (the file names: re-exported for older imports)
+    CHECKPOINT_DIR,
+    COMMAND_FILE,
+    CONFIG_FILE,
+    ERROR_FILE,
+    EVAL_CURVE_FILE,
+    EVALUATION_FILE,
+    MODEL_FILE,
+    PROGRESS_BEFORE_FILE,
+    PROGRESS_FILE,
+    STATUS_FILE,
+    UNTRAINED_FILE,
+    VERSIONS_FILE,
+    TrialFolder,
+    check_trial,
+    move_aside,
+    rebuilt_status,
+    sha256_file,
+    usable_status,
+)
 
 FORMAT_VERSION = 1
-CONFIG_FILE = "config.json"
-STATUS_FILE = "status.json"
-EVALUATION_FILE = "evaluation.json"
-MODEL_FILE = "model.zip"
-VERSIONS_FILE = "versions.json"
-COMMAND_FILE = "command.txt"
-EVAL_CURVE_FILE = "eval_curve.csv"
-PROGRESS_FILE = "progress.csv"
-PROGRESS_BEFORE_FILE = "progress.resumed.csv"
-ERROR_FILE = "error.txt"
-CHECKPOINT_DIR = "checkpoints"
 # eval_curve.csv rows a resume keeps (up to the checkpoint); "final" is written again
 CURVE_KEPT = ("untrained", "periodic")
 _CKPT_RE = re.compile(r"^step_(\d+)\.zip$")
@@ -482,7 +484,7 @@ class _TrialRun:
     # -- files
     def write_status(self, **changes: Any) -> None:
         self.status.update(changes, updated=now_iso())
-        atomic_write_json(self.out / STATUS_FILE, self.status)
+        TrialFolder(self.out).write_status(self.status)
 
     def add_curve_row(self, timesteps: int, ev: Evaluation, kind: str, train_seconds: float | None = None) -> None:
         row = {"timesteps": int(timesteps), "kind": kind, **ev.aggregates()}
@@ -534,8 +536,7 @@ class _TrialRun:
             "eval": eval_seeds(cfg.eval.episodes, cfg.eval.first_seed),
             "periodic_eval": eval_seeds(cfg.eval.periodic_episodes, cfg.eval.first_seed),
         }
-        atomic_write_json(
-            self.out / CONFIG_FILE,
+        TrialFolder(self.out).write_config(
             {
                 "format": FORMAT_VERSION,
                 "label": spec.label or spec.extractor,
@@ -801,8 +802,7 @@ class _TrialRun:
         atomic_write_json(self.out / EVALUATION_FILE, record)
         self.write_status(state="done", phase="done", finished=now_iso(),
                           eval_seconds=round(eval_seconds, 3), note=self.note,
-                          checksums={MODEL_FILE: model_sha,
-                                     EVALUATION_FILE: sha256_file(self.out / EVALUATION_FILE)},
+                          checksums=TrialFolder(self.out).checksums(),
                           wall_seconds_last_attempt=round(time.perf_counter() - t_start, 3))
         return TrialResult(
             label=spec.label or spec.extractor, extractor=spec.extractor, seed=spec.seed,
@@ -883,8 +883,8 @@ def run_trial(spec: TrialSpec | Mapping[str, Any]) -> TrialResult:
         what = check.describe()
         if check.plan == "rebuild-status":
             move_aside(out, STATUS_FILE)
-            atomic_write_json(out / STATUS_FILE, rebuilt_status(check, spec.fingerprint,
-                                                                Config.from_dict(spec.config).train.steps))
+            TrialFolder(out).write_status(rebuilt_status(check, spec.fingerprint,
+                                                         Config.from_dict(spec.config).train.steps))
             res = read_result(out, spec.label, spec.extractor, spec.seed)
             res.skipped = True
             res.note = f"repaired: {what}; rebuilt it from evaluation.json (nothing retrained)"
@@ -920,10 +920,9 @@ def _repair_curve(out: Path, record: Mapping[str, Any] | None) -> str | None:
 def _repair_config(spec: TrialSpec) -> str | None:
     """Write ``config.json`` again when it is damaged (check_trial_folder vouched for the spec)."""
     out = Path(spec.out)
-    old = read_json(out / CONFIG_FILE)
-    if isinstance(old, dict) and old.get("fingerprint") == spec.fingerprint:
+    why = TrialFolder(out).config_problem(spec.fingerprint)
+    if why is None:
         return None
-    why = "missing" if not (out / CONFIG_FILE).exists() else "unreadable"
     move_aside(out, CONFIG_FILE)
     _TrialRun(spec).write_static_files(command=False)
     return f"repaired: {CONFIG_FILE} was {why}; rewrote it from the requested settings (nothing retrained)"

@@ -33,7 +33,10 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("sb3", ("drivefx_core.extractor", "drivefx_core.progress", "drivefx_core.castcache")),
     ("api", ("drivefx_core", "drivefx_core.testing", "drivefx_core.contract_targets")),
     ("io", ("drivefx_core.config", "drivefx_core.provenance", "drivefx_core.studylock")),
-    ("evaluation", ("drivefx_core.evaluation", "drivefx_core.integrity", "drivefx_core.baselines")),
+    # the trial folder (names, checks, TrialFolder) sits with the evaluation: its checks read
+    # evaluation records, and the untrained baseline writes through it
+    ("evaluation", ("drivefx_core.evaluation", "drivefx_core.trialfolder", "drivefx_core.trialfolder.*",
+                    "drivefx_core.integrity", "drivefx_core.baselines")),
     ("trial", ("drivefx_core.trial", "drivefx_core.trial.*")),
     ("executors", ("drivefx_core.executors", "drivefx_core.executors.*")),
     # reading study folders and their statistics: the study's summary uses them, the report more

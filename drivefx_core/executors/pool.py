@@ -33,18 +33,15 @@ from typing import Any
 
 from drivefx_core.errors import ConfigError, first_line
 from drivefx_core.interrupt import received
-from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
+from drivefx_core.provenance import atomic_write_json, read_json
 from drivefx_core.trial import (
-    CONFIG_FILE,
-    ERROR_FILE,
-    STATUS_FILE,
     TrialResult,
     TrialSpec,
     finished_result,
-    is_done,
     read_result,
     run_trial,
 )
+from drivefx_core.trialfolder import TrialFolder
 
 #: set in every job's environment unless already set (why: the module doc)
 OPENMP_ENV = {"OMP_WAIT_POLICY": "PASSIVE", "GOMP_SPINCOUNT": "0"}
@@ -192,12 +189,7 @@ def _stop(procs: Any) -> None:
 def _failed(spec: TrialSpec, error: str) -> TrialResult:
     """A trial whose process died without a result: record it in its folder, if it has one."""
     folder = Path(spec.out)
-    if (folder / CONFIG_FILE).is_file() and not is_done(folder):
-        status = dict(read_json(folder / STATUS_FILE) or {})
-        status.update(state="failed", error=error, finished=now_iso(), updated=now_iso())
-        with contextlib.suppress(OSError):
-            atomic_write_json(folder / STATUS_FILE, status)
-            atomic_write_text(folder / ERROR_FILE, error + "\n")
+    TrialFolder(folder).record_failed(error)
     res = read_result(folder, spec.label, spec.extractor, spec.seed)
     res.out, res.state, res.error = spec.out, "failed", error
     return res

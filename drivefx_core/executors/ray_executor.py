@@ -39,19 +39,14 @@ import torch.utils.flop_counter  # noqa: F401, E402  isort: skip
 
 from drivefx_core.errors import ConfigError, DrivefxError, error_line, first_line
 from drivefx_core.interrupt import stop_on_signals
-from drivefx_core.provenance import atomic_write_json, atomic_write_text, now_iso, read_json
 from drivefx_core.trial import (
-    CONFIG_FILE,
-    ERROR_FILE,
-    PROGRESS_FILE,
-    STATUS_FILE,
     TrialResult,
     TrialSpec,
     finished_result,
-    is_done,
     read_result,
     run_trial,
 )
+from drivefx_core.trialfolder import PROGRESS_FILE, TrialFolder
 
 RAY_EXTRA = "pip install 'drivefx[ray]'"
 DEFAULT_MAX_RETRIES = 3
@@ -186,7 +181,7 @@ class TrialProgress:
 def read_progress(folder: str | os.PathLike) -> dict[str, Any]:
     """``status.json`` plus steps done and steps/s from the last row of ``progress.csv``."""
     folder = Path(folder)
-    status = read_json(folder / STATUS_FILE) or {}
+    status = TrialFolder(folder).read_status()
     row = _last_csv_row(folder / PROGRESS_FILE)
     logged = _number(row.get("time/total_timesteps"))
     steps = max(int(status.get("timesteps") or 0), int(logged or 0))
@@ -399,13 +394,7 @@ class RayExecutor:
     def _failed(self, spec: TrialSpec, error: str, detail: str) -> TrialResult:
         """A trial whose task ended without a result: record it in its folder, if it has one."""
         folder = Path(spec.out)
-        status = read_json(folder / STATUS_FILE)
-        if (folder / CONFIG_FILE).is_file() and not is_done(folder):
-            status = dict(status or {})
-            status.update(state="failed", error=error, finished=now_iso(), updated=now_iso())
-            with contextlib.suppress(OSError):
-                atomic_write_json(folder / STATUS_FILE, status)
-                atomic_write_text(folder / ERROR_FILE, detail.rstrip() + "\n")
+        TrialFolder(folder).record_failed(error, detail)
         res = read_result(folder, spec.label, spec.extractor, spec.seed)
         res.out, res.state, res.error = spec.out, "failed", error
         return res
@@ -513,14 +502,7 @@ class RayExecutor:
             with contextlib.suppress(Exception):
                 ray.cancel(ref, force=True)
         for i in refs.values():
-            folder = Path(specs[i].out)
-            status = read_json(folder / STATUS_FILE)
-            if status and status.get("state") == "running":
-                status.update(state="interrupted", finished=now_iso(), updated=now_iso(),
-                              error="stopped (the Ray task was cancelled); rerun the same command "
-                                    "to resume")
-                with contextlib.suppress(OSError):
-                    atomic_write_json(folder / STATUS_FILE, status)
+            TrialFolder(specs[i].out).record_interrupted("stopped (the Ray task was cancelled)")
 
 
 __all__ = [

@@ -69,7 +69,8 @@ def _trial_record(t: TrialData) -> dict[str, Any]:
 
 
 def _warnings(study: StudyData, stats: dict[str, MetricStats]) -> list[str]:
-    out = []
+    out = list(study.header_mismatches())
+    out += [w + "." for t in study.trials for w in t.warnings]
     few = [(a.label, len(a.done)) for a in study.arms if 0 < len(a.done) < MIN_SEEDS]
     if few:
         lst = ", ".join(f"{label} {n}" for label, n in few)

@@ -16,17 +16,19 @@ from typing import Any
 from drivefx_core.config import Config
 from drivefx_core.errors import ConfigError
 from drivefx_core.provenance import read_csv, read_json
-from drivefx_core.trial import (
+from drivefx_core.trialfolder import (
     CONFIG_FILE,
     EVAL_CURVE_FILE,
-    EVALUATION_FILE,
     MODEL_FILE,
     PROGRESS_FILE,
     STATUS_FILE,
     VERSIONS_FILE,
+    DamagedTrialError,
+    TrialFolder,
 )
 
 STUDY_FILE = "study.json"
+EXPORT_FILE = "export.json"  # drivefx_core.study.folders.EXPORT_FILE (a layer above: not imported)
 STEP_KEY = "time/total_timesteps"
 TRAIN_RETURN_KEY = "rollout/ep_rew_mean"
 
@@ -41,7 +43,10 @@ class TrialData:
 
     ``state``: ``done`` (status done and a readable ``evaluation.json`` with episodes),
     ``failed``, ``running`` (unfinished: running now or killed), ``incomplete`` (status
-    says done but the evaluation is missing or unreadable) or ``missing`` (no status).
+    says done but a file fails :meth:`TrialFolder.open_finished`: the evaluation is
+    missing, unreadable or changed since it was written, the config changed) or
+    ``missing`` (no status). ``warnings``: what is unreadable in a finished trial
+    (its curves), named in the report.
     """
 
     label: str
@@ -57,6 +62,7 @@ class TrialData:
     evaluation: dict[str, Any] | None = None
     train_curve: list[tuple[float, float]] = field(default_factory=list)  # (steps, return)
     eval_curve: list[tuple[float, float, float]] = field(default_factory=list)  # (steps, return, survival)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def done(self) -> bool:
@@ -107,13 +113,29 @@ class StudyData:
     record: dict[str, Any]
     arms: list[ArmData]
 
+    def _from_trials(self, key: str) -> Any:
+        """``key`` of the finished trials' config.json when they agree, else ``None``."""
+        vals = {t.config.get(key) for t in self.trials if t.done and t.config}
+        return vals.pop() if len(vals) == 1 else None
+
     @property
     def scenario(self) -> str:
-        return str(self.record.get("scenario", "?"))
+        """The trials' scenario (study.json's header only when no trial says): DM09r."""
+        return str(self._from_trials("scenario") or self.record.get("scenario", "?"))
 
     @property
     def steps(self) -> int:
-        return int(self.record.get("steps", 0) or 0)
+        return int(self._from_trials("steps") or self.record.get("steps", 0) or 0)
+
+    def header_mismatches(self) -> list[str]:
+        """Where study.json's header disagrees with the finished trials' config.json."""
+        out = []
+        for key in ("scenario", "steps"):
+            mine, theirs = self.record.get(key), self._from_trials(key)
+            if theirs is not None and mine != theirs:
+                out.append(f"study.json says {key} {mine!r} but its finished trials' config.json say "
+                           f"{theirs!r}; the report uses the trials' (rerun the compare to rewrite study.json)")
+        return out
 
     @property
     def seeds(self) -> list[int]:
@@ -189,7 +211,8 @@ def read_eval_curve(folder: Path) -> list[tuple[float, float, float]]:
     return sorted(out)
 
 
-def _load_trial(study_dir: Path, label: str, extractor: str, t: dict[str, Any]) -> TrialData:
+def _load_trial(study_dir: Path, label: str, extractor: str, t: dict[str, Any],
+                export_of: str | None = None) -> TrialData:
     rel = str(t.get("folder") or f"{label}/seed_{t.get('seed')}")
     folder = study_dir / rel
     td = TrialData(label=label, extractor=extractor, seed=int(t.get("seed", -1)), folder=folder,
@@ -202,6 +225,10 @@ def _load_trial(study_dir: Path, label: str, extractor: str, t: dict[str, Any]) 
     td.versions = read_json(folder / VERSIONS_FILE)
     td.train_curve = read_train_curve(folder)
     td.eval_curve = read_eval_curve(folder)
+    for name, curve in ((PROGRESS_FILE, td.train_curve), (EVAL_CURVE_FILE, td.eval_curve)):
+        if (folder / name).exists() and not curve:  # DM27: a curve dropped silently reads as "no data"
+            td.warnings.append(f"{label} seed {td.seed}: {name} is unreadable or holds no curve rows; "
+                               "its learning curve is left out")
     state = td.status.get("state")
     if not td.status:
         td.reason = f"no readable {STATUS_FILE} (never started or deleted)"
@@ -209,15 +236,12 @@ def _load_trial(study_dir: Path, label: str, extractor: str, t: dict[str, Any]) 
         td.state = "failed"
         td.reason = td.status.get("error") or "failed (no error recorded; see error.txt)"
     elif state == "done":
-        ev = read_json(folder / EVALUATION_FILE)
-        if not isinstance(ev, dict):
-            td.state = "incomplete"
-            td.reason = f"status is done but {EVALUATION_FILE} is missing or unreadable"
-        elif not ev.get("per_episode"):
-            td.state = "incomplete"
-            td.reason = f"{EVALUATION_FILE} has no per-episode records"
+        try:  # the checks compare runs: a changed evaluation.json is not published (DM14r)
+            finished = TrialFolder(folder).open_finished(model=False, export_of=export_of)
+        except DamagedTrialError as exc:
+            td.state, td.reason = "incomplete", str(exc).rstrip(".")
         else:
-            td.state, td.evaluation = "done", ev
+            td.state, td.evaluation = "done", finished.evaluation
     else:
         td.state = "running"
         phase = td.status.get("phase") or "?"
@@ -244,6 +268,8 @@ def load_study(path: str | os.PathLike) -> StudyData:
         what = "unreadable" if (p / STUDY_FILE).exists() else "missing"
         raise ConfigError(f"{str(p)!r} is not a study folder ({STUDY_FILE} {what}); "
                           "pass the --out folder of a drivefx compare.")
+    export = read_json(p / EXPORT_FILE)
+    export_of = str(export.get("source") or p) if isinstance(export, dict) else None
     arms = []
     for a in record.get("arms", []):
         label = a.get("label") or a.get("extractor", "?")
@@ -251,7 +277,7 @@ def load_study(path: str | os.PathLike) -> StudyData:
                       pretrained=bool(a.get("pretrained")), folder=a.get("folder", label))
         trials = sorted((t for t in record.get("trials", []) if t.get("label") == label),
                         key=lambda t: int(t.get("seed", 0)))
-        arm.trials = [_load_trial(p, label, arm.extractor, t) for t in trials]
+        arm.trials = [_load_trial(p, label, arm.extractor, t, export_of) for t in trials]
         arms.append(arm)
     return StudyData(path=p, record=record, arms=arms)
 

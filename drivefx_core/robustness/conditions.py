@@ -28,9 +28,10 @@ from drivefx_core.errors import ConfigError
 from drivefx_core.evaluation import env_options, eval_seeds, evaluate
 from drivefx_core.extractor import loading_saved_model
 from drivefx_core.numbers import check_positive_int
-from drivefx_core.provenance import atomic_write_json, fingerprint, read_json
+from drivefx_core.provenance import atomic_write_json, fingerprint
 from drivefx_core.scenarios import get_scenario, list_scenarios, make_env
 from drivefx_core.study import check_out_dir
+from drivefx_core.trialfolder import TrialFolder
 
 IN_DISTRIBUTION = "in_distribution"
 #: env config keys that carry over to another scenario (the rest is scenario-specific)
@@ -106,7 +107,7 @@ class TrialRun:
 
     @property
     def model_path(self) -> Path:
-        return self.folder / "model.zip"
+        return TrialFolder(self.folder).model_path
 
     def eval_seeds(self, episodes: int | None = None) -> list[int]:
         return eval_seeds(episodes or self.config.eval.episodes, self.config.eval.first_seed)
@@ -122,14 +123,15 @@ def load_trial(run: str | os.PathLike) -> TrialRun:
             f"{str(folder)!r} is a study folder; pass one of its trial folders, e.g. "
             f"{str(folder)}/<extractor>/seed_0 (or use drivefx robustness {str(folder)})."
         )
-    meta = read_json(folder / "config.json")
-    if not isinstance(meta, dict) or "config" not in meta:
+    tf = TrialFolder(folder)
+    if tf.read_config() is None:
         raise ConfigError(f"{str(folder)!r} has no readable config.json; it is not a drivefx trial folder.")
-    if not (folder / "model.zip").is_file():
+    if not tf.model_path.is_file() and not tf.check(model=False).was_done:
         raise ConfigError(
             f"{str(folder)!r} has no model.zip (training did not finish); rerun its train/compare "
             "command to resume it."
         )
+    meta = tf.open_finished(model=True).meta  # the checks compare runs, model checksum included
     return TrialRun(folder, meta, Config.from_dict(meta["config"]))
 
 

@@ -60,6 +60,7 @@ from drivefx_core.robustness.conditions import (
 )
 from drivefx_core.scenarios import get_scenario, list_scenarios
 from drivefx_core.study import export_source, is_export
+from drivefx_core.trialfolder import EVALUATION_FILE, TrialFolder
 
 ROBUSTNESS_DIR = "robustness"
 CELL_FORMAT = 1
@@ -144,20 +145,28 @@ def plan_robustness(
     check_positive_int(episodes, "--episodes", none=True)
     data = load_study(study)
     trials = []
+    skipped: list[str] = []
     for arm in data.arms:
-        for t in arm.done:
-            if t.model_path is None:
-                continue
-            trials.append({"label": arm.label, "folder": arm.folder, "seed": t.seed,
-                           "trial": load_trial(t.folder)})
+        for t in arm.trials:
+            if is_export(data.path):
+                continue  # results only: refused below, naming the source
+            if not (t.done or t.state == "incomplete"):
+                skipped.append(f"{arm.label} seed {t.seed} skipped: {t.reason}")
+            else:
+                try:  # the checks compare runs, the model's checksum included (DM19, DM21)
+                    trials.append({"label": arm.label, "folder": arm.folder, "seed": t.seed,
+                                   "trial": load_trial(t.folder)})
+                except ConfigError as exc:  # named, and the other trials still run (DM20)
+                    skipped.append(f"{arm.label} seed {t.seed} skipped: {exc}")
     if not trials and is_export(data.path):
         raise ConfigError(
             f"study {str(data.path)!r} is an export (results only, no models); run the robustness "
             f"matrix on {export_source(data.path)!r}, then export it again."
         )
     if not trials:
+        why = f" ({skipped[0]})" if skipped else ""
         raise ConfigError(
-            f"study {str(data.path)!r} has no finished trial with a model.zip; run its compare first."
+            f"study {str(data.path)!r} has no finished trial with an intact model.zip{why}; run its compare first."
         )
     scenario = trials[0]["trial"].scenario
     levels = QUICK_LEVELS if quick else (1, 2, 3)
@@ -170,7 +179,7 @@ def plan_robustness(
         raise ConfigError(
             f"--episodes {episodes} is more than the trials' {n_eval} evaluation episodes; pass at most {n_eval}."
         )
-    return RobustnessPlan(data.path, trials, conditions, episodes, notices)
+    return RobustnessPlan(data.path, trials, conditions, episodes, skipped + notices)
 
 
 # -- cells ----------------------------------------------------------------------------------
@@ -207,7 +216,7 @@ def cached_cell(path: Path, trial: TrialRun, condition: Condition, seeds: Sequen
 
 
 def _from_trial_evaluation(trial: TrialRun, seeds: Sequence[int]) -> list[dict] | None:
-    ev = read_json(trial.folder / "evaluation.json")
+    ev = TrialFolder(trial.folder).read_evaluation()
     if not isinstance(ev, dict) or ev.get("deterministic", True) != trial.config.eval.deterministic:
         return None
     return _subset(ev, seeds)
@@ -253,7 +262,7 @@ def _fill(job: TrialJob, trial: TrialRun, seeds: list[int], envs: dict[str, Any]
         episodes = _from_trial_evaluation(trial, seeds) if c.id == IN_DISTRIBUTION else None
         t0 = time.perf_counter()
         if episodes is not None:
-            source = "evaluation.json"
+            source = EVALUATION_FILE
             ev_dict = {"scenario": trial.scenario, "seeds": list(seeds), "per_episode": episodes}
         else:
             if model is None:

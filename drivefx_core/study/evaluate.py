@@ -13,13 +13,10 @@ from drivefx_core.errors import (
 )
 from drivefx_core.evaluation import env_options, eval_seeds, evaluate
 from drivefx_core.extractor import loading_saved_model
-from drivefx_core.integrity import check_trial, model_problem, usable_status
 from drivefx_core.numbers import check_positive_int
-from drivefx_core.provenance import (
-    atomic_write_json,
-    read_json,
-)
-from drivefx_core.study.folders import STUDY_FILE, check_out_dir
+from drivefx_core.provenance import atomic_write_json
+from drivefx_core.study.folders import STUDY_FILE, check_out_dir, export_source, is_export
+from drivefx_core.trialfolder import TrialFolder
 
 
 def evaluate_run(
@@ -35,28 +32,24 @@ def evaluate_run(
         raise ConfigError(
             f"{str(run)!r} is a study folder; pass one of its trial folders, e.g. {str(run)}/<extractor>/seed_0."
         )
-    meta = read_json(run / "config.json")
-    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+    folder = TrialFolder(run)
+    if folder.read_config() is None:
         raise ConfigError(f"{str(run)!r} has no readable config.json; it is not a drivefx trial folder.")
-    model_path = run / "model.zip"
-    if not model_path.is_file():
-        if check_trial(run).was_done:  # it had finished: the model was deleted or moved since
-            raise ConfigError(
-                f"{str(model_path)!r} of this finished trial is missing; rerun the train/compare command "
-                "that made it: it retrains the model from the trial's newest checkpoint."
-            )
+    model_path = folder.model_path
+    study = run.parent.parent
+    source = export_source(study) if is_export(study) else None
+    if source is not None and not model_path.is_file():  # X15: not "rerun compare", which an export refuses
+        rel = f"{run.parent.name}/{run.name}"
+        raise ConfigError(
+            f"{str(run)!r} is a trial of an export of {source!r} (results only, no model.zip); "
+            f"evaluate the source trial instead: drivefx evaluate {source}/{rel}"
+        )
+    if not model_path.is_file() and not folder.check(model=False).was_done:
         raise ConfigError(
             f"{str(run)!r} has no model.zip (training did not finish); rerun its train/compare "
             "command to resume it."
         )
-
-    status = usable_status(read_json(run / "status.json"))
-    expected = (status.get("checksums") or {}).get("model.zip")
-    if why := model_problem(model_path, expected):
-        raise ConfigError(
-            f"{str(model_path)!r} is {why}; rerun the train/compare command that made it: it "
-            "retrains the model from the trial's newest checkpoint (the damaged file is kept)."
-        )
+    meta = folder.open_finished(model=True, export_of=source).meta  # the checks compare runs
     check_positive_int(episodes, "--episodes", none=True)
     cfg = Config.from_dict(meta["config"])
     n = episodes or cfg.eval.episodes

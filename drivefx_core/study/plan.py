@@ -45,6 +45,7 @@ from drivefx_core.trial import (
     check_trial_folder,
     make_trial_spec,
 )
+from drivefx_core.trialfolder import CONFIG_FILE
 
 
 def plan_study(
@@ -217,7 +218,7 @@ def plan_train(
     if out is None:
         out = Path("runs") / f"{arm_folder(name, pre)}_seed{seed}"
     out = Path(out).expanduser()
-    old = read_json(out / "config.json") if out.is_dir() else None
+    old = read_json(out / CONFIG_FILE) if out.is_dir() else None
     recorded = old.get("speed_decision") if isinstance(old, dict) else None
     kwargs, decision = _concrete_speed(name, arm_label(name, pre), kwargs, cfg, obs_space, recorded, out)
     spec = make_trial_spec(

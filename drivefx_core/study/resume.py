@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core import studylock
-from drivefx_core.baselines import UNTRAINED_FILE
 from drivefx_core.config import fingerprint_settings
 from drivefx_core.errors import ConfigError
 from drivefx_core.integrity import (
@@ -31,6 +30,7 @@ from drivefx_core.provenance import (
 from drivefx_core.study.folders import LOCK_FILE, STUDY_FILE, export_source, is_export
 from drivefx_core.study.record import StudyPlan
 from drivefx_core.trial import check_trial_folder
+from drivefx_core.trialfolder import CONFIG_FILE, STATUS_FILE, UNTRAINED_FILE
 
 
 def check_existing_study(plan: StudyPlan) -> None:
@@ -51,10 +51,10 @@ def check_existing_study(plan: StudyPlan) -> None:
     old = read_json(out / STUDY_FILE)
     if old is not None and study_record_problem(old):
         old = None
-    if old is None and ((out / STUDY_FILE).exists() or any(out.glob("*/seed_*/status.json"))):
+    if old is None and ((out / STUDY_FILE).exists() or any(out.glob(f"*/seed_*/{STATUS_FILE}"))):
         _recover_study_record(plan)  # damaged or deleted: the trial folders say what it held
     elif old is None:
-        if (out / "config.json").exists():
+        if (out / CONFIG_FILE).exists():
             raise ConfigError(
                 f"{str(out)!r} is a trial folder (drivefx train); give the study its own --out folder."
             )
@@ -99,7 +99,7 @@ def _recover_study_record(plan: StudyPlan) -> None:
     planned = {str(Path(s.out).relative_to(out)) for s in plan.specs}
     arms: dict[str, dict[str, Any]] = {}
     trials: list[dict[str, Any]] = []
-    for cfg_path in sorted(out.glob("*/seed_*/config.json")):
+    for cfg_path in sorted(out.glob(f"*/seed_*/{CONFIG_FILE}")):
         meta = read_json(cfg_path)
         folder = str(cfg_path.parent.relative_to(out))
         if not isinstance(meta, dict) or not isinstance(meta.get("settings"), dict):
