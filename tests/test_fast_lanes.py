@@ -226,8 +226,9 @@ def test_episodes_are_identical_with_and_without_fast_lanes(name, index_every_ro
     real_boxes = fast_lanes.IndexedRoadMixin._search_boxes
     monkeypatch.setattr(fast_lanes.IndexedRoadMixin, "_search_boxes",
                         lambda self, *a: indexed_calls.append(1) or real_boxes(self, *a))
-    stock = make_env(name, seed=11, config={"fast_lanes": False})
-    fast = make_env(name, seed=11, config={"fast_lanes": True})
+    # backend="highway": this compares fast_lanes with stock code (native_sim has its own search)
+    stock = make_env(name, seed=11, config={"fast_lanes": False, "backend": "highway"})
+    fast = make_env(name, seed=11, config={"fast_lanes": True, "backend": "highway"})
     (oa, _), (ob, _) = stock.reset(), fast.reset()
     assert type(stock.unwrapped.road.network) is RoadNetwork
     assert not isinstance(stock.unwrapped.road, IndexedRoadMixin)

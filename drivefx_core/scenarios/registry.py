@@ -37,6 +37,10 @@ FAST_RENDER = True
 #: stock highway-env, fewer distance evaluations); config key ``fast_lanes``.
 FAST_LANES = True
 
+#: Simulate traffic with drivefx_core.scenarios.native_sim (the same states as stock
+#: highway-env, bit for bit; config key ``backend``: "native" or "highway").
+BACKEND = "native"
+
 SIMULATION_FREQUENCY = 15  # Hz, highway-env's default
 POLICY_FREQUENCY = 5  # decisions per second, racetrack's default: one step = 0.2 s
 
@@ -117,6 +121,7 @@ class Scenario:
             "terminate_off_road": True,
             "fast_render": FAST_RENDER,
             "fast_lanes": FAST_LANES,
+            "backend": BACKEND,
         }
         object.__setattr__(self, "config", _freeze({**common, **self.config}))
 
