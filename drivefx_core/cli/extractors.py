@@ -10,6 +10,7 @@ import torch
 from rich.console import Console
 from rich.table import Table
 
+from drivefx_core.cli.tables import Column, print_table
 from drivefx_core.errors import ConfigError, DrivefxError, first_line
 from drivefx_core.extractor import DrivefxExtractor
 from drivefx_core.introspect import count_parameters, flops_per_observation
@@ -101,23 +102,18 @@ def list_extractors_command(pattern: str, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(rows, indent=2))
         return
-    table = Table(title=f"drivefx extractors ({pattern})")
-    table.add_column("name", no_wrap=True)
-    for col in ("family", "plugin", "params", "pretrained", "adapter", "summary"):
-        table.add_column(col, overflow="fold")
+    columns = [Column("name", keep=9), Column("family", keep=5), Column("plugin", keep=2),
+               Column("params", "right", keep=6), Column("pretrained", keep=4),
+               Column("adapter", keep=1, wrap=True), Column("summary", keep=7, wrap=True)]
+    cells, styles = [], []
     for r in rows:
         ok = r["status"] == "ok"
         plugin = f"{r['plugin']} ({r['distribution']} {r['version']})".strip() if ok else r["plugin"]
-        table.add_row(
-            r["name"] if ok else f"[red]{r['name']}[/red]",
-            r["family"],
-            plugin,
-            human(r["params"]) if r["params"] else "-",
-            r["pretrained"] or "-",
-            r["adapter"],
-            r["summary"] if ok else f"[red]{r['status']}[/red]",
-        )
-    Console().print(table)
+        cells.append([r["name"], r["family"], plugin, human(r["params"]) if r["params"] else "-",
+                      r["pretrained"] or "-", r["adapter"], r["summary"] if ok else r["status"]])
+        styles.append(None if ok else "red")
+    print_table(columns, cells, title=f"drivefx extractors ({pattern})", styles=styles,
+                footnotes=["All fields of every extractor: drivefx list-extractors --json."] if rows else ())
     if not rows:
         click.echo(f"No extractor matches {pattern!r}; try `drivefx list-extractors`.")
 
@@ -177,13 +173,10 @@ def plugins_command(as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps([vars(i) | {"broken": i.broken} for i in infos], indent=2))
         return
-    table = Table(title="drivefx plugins")
-    for col in ("plugin", "distribution", "version", "hooks", "extractors", "status"):
-        table.add_column(col, overflow="fold")
-    for i in infos:
-        table.add_row(
-            i.name, i.distribution, i.version, ", ".join(i.hooks), str(len(i.extractors)),
-            f"[red]broken: {i.error}[/red]" if i.broken else "ok",
-        )
-    Console().print(table)
+    columns = [Column("plugin", keep=9), Column("distribution", keep=5), Column("version", keep=4),
+               Column("hooks", keep=1, wrap=True), Column("extractors", "right", keep=6),
+               Column("status", keep=8, wrap=True)]
+    print_table(columns, [[i.name, i.distribution, i.version, ", ".join(i.hooks), str(len(i.extractors)),
+                           f"broken: {i.error}" if i.broken else "ok"] for i in infos],
+                title="drivefx plugins", styles=["red" if i.broken else None for i in infos])
 

@@ -18,31 +18,15 @@ def scenarios_command(as_json: bool) -> None:
         click.echo(json.dumps([s.to_dict() for s in scenarios], indent=2))
         return
 
-    from rich.console import Console
-    from rich.table import Table
+    from drivefx_core.cli.tables import Column, print_table
 
-    console = Console()
-    if not console.is_terminal:  # piped or captured: do not squeeze the table into 80 columns
-        console = Console(width=max(console.width, 180))
-    table = Table(title="drivefx scenarios (observation: 150x150 grey image, uint8)")
-    table.add_column("name", no_wrap=True, style="bold")
-    table.add_column("env id", no_wrap=True)
-    table.add_column("base env", no_wrap=True)
-    table.add_column("action space", no_wrap=True)
-    table.add_column("policy freq", justify="right", no_wrap=True)
-    table.add_column("time limit (steps)", justify="right", no_wrap=True)
-    table.add_column("summary", ratio=1, min_width=20)
-    for s in scenarios:
-        table.add_row(
-            s.name,
-            s.env_id,
-            s.base_env,
-            _short_space(s.action_space),
-            f"{s.policy_frequency} Hz",
-            f"{s.max_episode_steps} ({s.duration_s:g} s)",
-            s.summary,
-        )
-    console.print(table)
+    columns = [Column("name", keep=9), Column("env id", keep=3), Column("base env", keep=2),
+               Column("action space", keep=6), Column("policy freq", "right", keep=4),
+               Column("time limit (steps)", "right", keep=5), Column("summary", keep=7, wrap=True)]
+    rows = [[s.name, s.env_id, s.base_env, _short_space(s.action_space), f"{s.policy_frequency} Hz",
+             f"{s.max_episode_steps} ({s.duration_s:g} s)", s.summary] for s in scenarios]
+    print_table(columns, rows, title="drivefx scenarios (observation: 150x150 grey image, uint8)",
+                footnotes=["Every setting of every scenario: drivefx scenarios --json."])
 
 
 def _short_space(space: str) -> str:

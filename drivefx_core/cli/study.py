@@ -157,8 +157,10 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
         f"{n - todo} done already, {todo} to run."
     )
     summary = run_study(plan, executor, on_result=lambda r: click.echo(_result_line(r)))
-    con = console()
-    con.print(summary.rich_table())
+    from drivefx_core.cli.tables import Column, print_table
+
+    title, rows, notes = summary.display()
+    print_table([Column(*c) for c in summary.DISPLAY_COLUMNS], rows, title=title, footnotes=notes)
     click.echo(f"Summary: {plan.out}/summary.csv, {plan.out}/summary.md")
     if click.get_current_context().meta.get("drivefx.robustness"):  # --robustness: before the report
         from drivefx_core.cli.robustness import robustness_after_compare

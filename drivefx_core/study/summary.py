@@ -197,16 +197,41 @@ class Summary:
                 lines.append(f"- {m['label']} seed {m['seed']} ({m['folder']}): {m['state']}{err}")
         return "\n".join(lines) + "\n"
 
-    def rich_table(self):
-        from rich.table import Table
+    #: the console table: (header, justify, keep, wrap); on a narrow terminal the lowest
+    #: ``keep`` goes first, and the numbers that compare arms (return, survival) stay
+    DISPLAY_COLUMNS = (
+        ("extractor", "left", 9, False), ("seeds", "right", 6, False), ("return", "right", 8, True),
+        ("survival s", "right", 8, True), ("crash", "right", 5, False), ("off-road", "right", 3, False),
+        ("train time", "right", 2, False), ("vs untrained", "right", 4, True),
+    )
 
-        t = Table(title=f"{self.scenario}, {self.steps:,} steps, {self.episodes} eval episodes")
-        for h in self.HEADERS:
-            t.add_column(h, justify="left" if h == "extractor" else "right",
-                         no_wrap=h == "extractor")
-        for cells in self.table_rows():
-            t.add_row(*cells)
-        return t
+    def display(self) -> tuple[str, list[list[str]], list[str]]:
+        """The console table: title, rows (cells of :data:`DISPLAY_COLUMNS`) and footnotes.
+
+        Short cells, so 80 columns hold the numbers: "too few seeds" is said once, in a
+        footnote, instead of in every cell without an interval.
+        """
+        rows, few = [], set()
+        for r in [*self.rows, *self.baselines]:
+            if r.return_ci is None and r.seeds_done and not math.isnan(r.return_mean):
+                few.add(r.seeds_done)
+            rows.append([
+                r.label, f"{r.seeds_done}/{r.seeds_total}",
+                _fmt_ci(r.return_mean, r.return_ci, 2, None, short=True),
+                _fmt_ci(r.survival_s_mean, r.survival_s_ci, 1, None, short=True),
+                _pct(r.crash_rate), _pct(r.off_road_rate),
+                "n/a" if math.isnan(r.train_time_s_mean) else _duration(r.train_time_s_mean),
+                _fmt_vs(r.vs_untrained) if r.kind == "arm" else "baseline",
+            ])
+        notes = []
+        if few:
+            seeds = " or ".join(str(n) for n in sorted(few))
+            notes.append(f"No 95% interval where {seeds} seed(s) are done: too few seeds for an interval "
+                         f"(given from {MIN_SEEDS_FOR_INTERVAL} seeds on).")
+        notes.append("return, survival: mean over seeds [95% CI]; vs untrained: survival ratio "
+                     "(trained - untrained, paired by seed); details in summary.md.")
+        title = f"{self.scenario}, {self.steps:,} steps, {self.episodes} eval episodes"
+        return title, rows, notes
 
     def write(self) -> None:
         out = Path(self.out)
@@ -225,9 +250,12 @@ def _ci(ci: tuple[float, float] | None, i: int) -> str:
     return "n/a" if ci is None else repr(float(ci[i]))
 
 
-def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int, n: int | None = None) -> str:
+def _fmt_ci(m: float, ci: tuple[float, float] | None, nd: int, n: int | None = None, *,
+            short: bool = False) -> str:
     if math.isnan(m):
         return "n/a"
+    if ci is None and short:  # the console table says "too few seeds" once, below it
+        return f"{m:.{nd}f}"
     if ci is None:
         return f"{m:.{nd}f} (n={n}: too few seeds for an interval)" if n else f"{m:.{nd}f} (CI n/a)"
     return f"{m:.{nd}f} [{ci[0]:.{nd}f}, {ci[1]:.{nd}f}]"
