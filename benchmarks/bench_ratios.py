@@ -38,6 +38,10 @@ noisy machine only such ratios mean anything. Sections:
 (f) allocator: the speed options' PPO update of each extractor of (b) with
     glibc's own allocator against ``train.allocator="keep"`` (freed memory
     reused, :mod:`drivefx_core.allocator`), fresh processes alternated.
+(g) simulation backends (issue #25): env steps/s of stock racetrack-v1 and of
+    the paper env with ``backend="highway"`` and ``backend="native"``, at 64x64
+    (2.0 px/m, the committed protocol) and 150x150, with 1 and 2 envs (2 envs:
+    SubprocVecEnv, and also both native envs in this process, DummyVecEnv).
 
 Runs unchanged on CUDA (``--device auto`` picks it). Prints a table and writes
 JSON (every repetition's seconds) and a Markdown copy of the table; the table
@@ -404,6 +408,67 @@ def allocator_ratios(names, obs_shape, samples: int, repeats: int, device: str) 
     return rows
 
 
+# -- (g) simulation backends --------------------------------------------------------------------
+
+#: (label, env config) of the observations section (g) times: the committed protocol's
+#: 64x64 frames at 2.0 px/m, and the scenario's default 150x150 at 2.5 px/m.
+BACKEND_SHAPES = (("64x64", {"observation": {"observation_shape": [64, 64], "scaling": 2.0}}),
+                  ("150x150", {}))
+
+
+def _in_process_vec_env(n_envs: int, config: dict[str, Any]):
+    """``n_envs`` drivefx paper envs stepped in this process (SB3's DummyVecEnv)."""
+    import functools
+
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from drivefx_core.scenarios.vec import make_monitored_env
+
+    return DummyVecEnv([functools.partial(make_monitored_env, "paper", i, None, {"config": dict(config)})
+                        for i in range(n_envs)])
+
+
+def backend_ratios(n_envs: int, steps: int, repeats: int) -> list[dict[str, Any]]:
+    """Env steps/s of stock racetrack-v1 and drivefx's paper env on each backend, per shape.
+
+    One row per shape; every variant of a row is timed round-robin in this process (the
+    SubprocVecEnv workers of 2 envs are processes of their own). With 2 envs,
+    ``native_in_process`` steps both envs in this process (DummyVecEnv), as a batched rollout.
+    """
+    out = []
+    for label, shape_config in BACKEND_SHAPES:
+        # the stock env's config replaces whole sub-dicts: merge the observation settings first
+        stock_obs = {**bench.stock_config("paper")[1]["observation"], **shape_config.get("observation", {})}
+        stock_obs["observation_shape"] = tuple(stock_obs["observation_shape"])
+        venvs = {
+            "stock": bench.make_bench_vec_env("paper", n_envs, 0, stock=True,
+                                              config={"observation": stock_obs}),
+            "highway": bench.make_bench_vec_env("paper", n_envs, 0,
+                                                config={**shape_config, "backend": "highway"}),
+            "native": bench.make_bench_vec_env("paper", n_envs, 0,
+                                               config={**shape_config, "backend": "native"}),
+        }
+        if n_envs > 1:
+            venvs["native_in_process"] = _in_process_vec_env(n_envs, {**shape_config, "backend": "native"})
+        try:
+            fns = {}
+            for k, v in venvs.items():
+                v.reset()
+                fns[k] = bench.env_step_fn(v, steps, seed=1)
+            times = interleaved(fns, repeats, "cpu", warmup=1)
+        finally:
+            for v in venvs.values():
+                v.close()
+        sps = {k: round(steps * n_envs / med(v), 1) for k, v in times.items()}
+        out.append({"shape": label, "n_envs": n_envs, "steps_per_env": steps, "seconds": times,
+                    "steps_per_s": sps,
+                    "native_vs_stock": round(sps["native"] / sps["stock"], 2),
+                    "highway_vs_stock": round(sps["highway"] / sps["stock"], 2),
+                    "native_vs_highway": round(sps["native"] / sps["highway"], 2)})
+        log(f"(g) {label}, {n_envs} env(s): " + ", ".join(f"{k} {v:.0f}/s" for k, v in sps.items()))
+    return out
+
+
 # -- report ------------------------------------------------------------------------------------
 
 
@@ -483,6 +548,17 @@ def rows(result: dict[str, Any]) -> list[tuple[str, ...]]:
         t.add_row("(c)", f"env steps/s, paper vs stock racetrack-v1, {r['n_envs']} env(s)",
                   f"{r['stock_steps_per_s']:.1f}", f"{r['drivefx_steps_per_s']:.1f}", x(r["ratio"]),
                   x(r.get("ratio_best")), ">= 1.8x", met(r["ratio"] >= 1.8))
+    for r in result.get("backends", []):
+        sps, times = r["steps_per_s"], r["seconds"]
+        best = min(times["stock"]) / min(times["native"])
+        t.add_row("(g)", f"env steps/s {r['shape']}, {r['n_envs']} env(s): stock racetrack-v1 vs "
+                  f"paper backend=native (highway backend {sps['highway']:.0f})",
+                  f"{sps['stock']:.1f}", f"{sps['native']:.1f}", x(r["native_vs_stock"]), x(best),
+                  ">= 10x", met(r["native_vs_stock"] >= 10))
+        if "native_in_process" in sps:
+            t.add_row("(g)", f"  same, {r['n_envs']} native envs in this process (DummyVecEnv) vs "
+                      "SubprocVecEnv", f"{sps['native']:.1f}", f"{sps['native_in_process']:.1f}",
+                      x(sps["native_in_process"] / sps["native"]), "", "-", "")
     d = result.get("end_to_end")
     if d:
         extra = " + PASSIVE" if d.get("omp_passive") else ""
@@ -515,7 +591,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--use-cache", action="store_true",
                    help="reuse cached 'auto' decisions instead of calibrating again in this run")
     p.add_argument("--compile", action="store_true", help="also time the speed options + torch.compile in (b)")
-    p.add_argument("--sections", default="abcdef", help="which sections to run (default abcdef)")
+    p.add_argument("--sections", default="abcdefg", help="which sections to run (default abcdefg)")
     p.add_argument("--extractors", default=",".join(SPEED_EXTRACTORS), help="extractors of section (b)")
     p.add_argument("--in-process", action="store_true",
                    help="time every extractor of (b) in this process (default: one fresh process each)")
@@ -577,6 +653,10 @@ def main(argv: list[str] | None = None) -> int:
     if "f" in args.sections:
         result["allocator"] = allocator_ratios(args.extractors.split(","), obs_shape, samples, max(2, repeats - 1),
                                                device)
+    if "g" in args.sections:
+        result["backends"] = []
+        for n in sorted({1, 2}):
+            result["backends"] += backend_ratios(n, 60 if args.quick else 150, max(3, repeats))
     if "e" in args.sections:
         result["threads"] = thread_settings(("nature_cnn", "squeezenet1_1"), obs_shape, samples, repeats, device)
     result["seconds"] = round(time.perf_counter() - t0, 1)

@@ -51,6 +51,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--study", type=Path, help="take each arm's speed options from this study's study.json")
     p.add_argument("--arms", default=",".join(ARMS))
     p.add_argument("--iterations", type=int, default=1, help="timed PPO iterations of n_steps (default 1)")
+    p.add_argument("--backends", default="native",
+                   help="simulation backends to time each arm on, in order (e.g. highway,native: "
+                        "issue #25's before/after in one run)")
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "profile_protocol"))
     args = p.parse_args(argv)
     cfg = load_config(args.config)
@@ -63,24 +66,27 @@ def main(argv: list[str] | None = None) -> int:
     for arm in args.arms.split(","):
         speed = {"compile": False, **(speeds.get(arm) or {"precision": "auto", "channels_last": "auto",
                                                        "fused_adam": "auto"})}
-        row = ppo_in_subprocess(arm, cfg.env.scenario, env=PASSIVE, threads=1, n_envs=1,
-                                rollout=cfg.ppo.n_steps, iterations=args.iterations, n_epochs=cfg.ppo.n_epochs,
-                                batch_size=cfg.ppo.batch_size, speed=dict(speed), env_config=cfg.env.config)
-        row["speed_requested"] = speed
-        result["rows"].append(row)
-        print(f"{arm}: {row['steps_per_s']:.1f} steps/s, rollout {row['rollout_seconds']:.1f} s, "
-              f"update {row['update_seconds']:.1f} s", flush=True)
+        for backend in args.backends.split(","):
+            row = ppo_in_subprocess(arm, cfg.env.scenario, env=PASSIVE, threads=1, n_envs=1,
+                                    rollout=cfg.ppo.n_steps, iterations=args.iterations,
+                                    n_epochs=cfg.ppo.n_epochs, batch_size=cfg.ppo.batch_size,
+                                    speed=dict(speed), env_config={**cfg.env.config, "backend": backend})
+            row["speed_requested"] = speed
+            row["backend"] = backend
+            result["rows"].append(row)
+            print(f"{arm} ({backend}): {row['steps_per_s']:.1f} steps/s, rollout "
+                  f"{row['rollout_seconds']:.1f} s, update {row['update_seconds']:.1f} s", flush=True)
     result["load_average_end"] = list(os.getloadavg())
     out = Path(args.out)
     out.with_suffix(".json").write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
     lines = [f"# One trial of {Path(args.config).name}: rollout vs update",
              "", f"`{result['command']}`, {result['started']}; load average "
              f"{result['load_average_start'][0]:.2f} before, {result['load_average_end'][0]:.2f} after.", "",
-             "| arm | speed options | steps/s | rollout s | update s | update share | 80k steps at this speed |",
-             "|---|---|---:|---:|---:|---:|---:|"]
+             "| arm | backend | speed options | steps/s | rollout s | update s | update share | 80k steps at this speed |",
+             "|---|---|---|---:|---:|---:|---:|---:|"]
     for r in result["rows"]:
         sp = r["speed_requested"]
-        lines.append(f"| {r['extractor']} | {sp.get('precision')}, channels_last {sp.get('channels_last')}, "
+        lines.append(f"| {r['extractor']} | {r.get('backend', '-')} | {sp.get('precision')}, channels_last {sp.get('channels_last')}, "
                      f"fused_adam {sp.get('fused_adam')} | {r['steps_per_s']:.1f} | {r['rollout_seconds']:.2f} | "
                      f"{r['update_seconds']:.2f} | {r['update_seconds'] / r['seconds']:.0%} | "
                      f"{80_000 / r['steps_per_s'] / 60:.0f} min |")
