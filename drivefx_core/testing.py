@@ -30,13 +30,20 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.envs import FakeImageEnv
 
-from drivefx_core.extractor import DrivefxExtractor, calibrate_norm, loading_saved_model, policy_kwargs
+from drivefx_core.extractor import (
+    DrivefxExtractor,
+    calibrate_norm,
+    loading_saved_model,
+    policy_kwargs,
+)
 from drivefx_core.options import PAPER_OBS_SHAPE
 from drivefx_core.registry import get_registry
 from drivefx_core.spec import ExtractorSpec
 
 CONTRACT_SHAPES: tuple[tuple[int, int, int], ...] = (PAPER_OBS_SHAPE, (4, *PAPER_OBS_SHAPE[1:]))
 PPO_CHECK = "ppo learn + save/load"
+#: sees distinct real frames and every layer gets gradient (:mod:`drivefx_core.signalcheck`)
+SIGNAL_CHECK = "signal on paper frames"
 
 
 def forward_check(shape: tuple[int, int, int]) -> str:
@@ -46,7 +53,7 @@ def forward_check(shape: tuple[int, int, int]) -> str:
 
 def contract_checks(ppo: bool = True) -> list[str]:
     """The names of the contract's checks, in the order they run."""
-    return [forward_check(s) for s in CONTRACT_SHAPES] + ([PPO_CHECK] if ppo else [])
+    return [forward_check(s) for s in CONTRACT_SHAPES] + [SIGNAL_CHECK] + ([PPO_CHECK] if ppo else [])
 
 
 @dataclass
@@ -135,6 +142,15 @@ def _check_ppo(name: str, features_dim: int, kwargs: dict[str, Any], workdir: Pa
         raise _fail(name, "save/load round trip", f"deterministic actions differ: {a1.ravel()} vs {a2.ravel()}")
 
 
+def _check_signal(name: str, features_dim: int, kwargs: dict[str, Any]) -> None:
+    from drivefx_core.signalcheck import BlindExtractorError, check_signal
+
+    try:
+        check_signal(name, dict(kwargs, features_dim=features_dim), scenario="paper")
+    except BlindExtractorError as exc:
+        raise _fail(name, SIGNAL_CHECK, str(exc)) from None
+
+
 def _checks(
     name: str, features_dim: int, ppo: bool, kwargs: dict[str, Any]
 ) -> list[tuple[str, Callable[[], None]]]:
@@ -142,6 +158,7 @@ def _checks(
         (forward_check(shape), lambda shape=shape: _check_forward(name, shape, features_dim, kwargs))
         for shape in CONTRACT_SHAPES
     ]
+    checks.append((SIGNAL_CHECK, lambda: _check_signal(name, features_dim, kwargs)))
     if ppo:
         def run_ppo() -> None:
             with tempfile.TemporaryDirectory() as tmp:
@@ -212,8 +229,11 @@ def check_extractor(
 
     Checks: it builds on (1, 150, 150) and (4, 150, 150); outputs are
     ``(B, features_dim)`` and finite; gradients reach every trainable parameter;
-    batch-1 and batch-N forwards agree in eval mode; a short PPO learn on a fake
-    image env runs; a save/load round trip gives identical deterministic actions.
+    batch-1 and batch-N forwards agree in eval mode; built as PPO builds it, it
+    gives distinct features for 64 real ``paper`` frames in both modes and every
+    layer gets a gradient that is not negligible against its weights (the signal
+    check, :mod:`drivefx_core.signalcheck`); a short PPO learn on a fake image env
+    runs; a save/load round trip gives identical deterministic actions.
     Raises ``AssertionError`` at the first failing check, with its message;
     exceptions the plugin's own code raises propagate unchanged.
     """

@@ -43,6 +43,7 @@ from drivefx_core.allocator import apply_allocator
 from drivefx_core.baselines import evaluate_untrained
 from drivefx_core.castcache import RolloutCastCache
 from drivefx_core.config import TRAIN_SEED_STRIDE, Config, check_device, fingerprint_settings
+from drivefx_core.diagnostics import LearningDiagnostics
 from drivefx_core.errors import (
     ConfigError,
     DiskFullError,
@@ -79,6 +80,8 @@ from drivefx_core.trialfolder import (  # noqa: F401  (the file names: re-export
     CHECKPOINT_DIR,
     COMMAND_FILE,
     CONFIG_FILE,
+    DIAGNOSTICS_FILE,
+    DIAGNOSTICS_LAYERS_FILE,
     ERROR_FILE,
     EVAL_CURVE_FILE,
     EVALUATION_FILE,
@@ -776,6 +779,8 @@ class _TrialRun:
         self.cast_cache = RolloutCastCache()
         return CallbackList([
             self.cast_cache,  # first: held before the others' rollout-start work, released after
+            # before the checkpoint: its rows reach the update saved
+            LearningDiagnostics(self.out / DIAGNOSTICS_FILE, self.out / DIAGNOSTICS_LAYERS_FILE),
             self.checkpointer,
             PeriodicEval(self, self.eval_env, cfg.eval.freq,
                          eval_seeds(cfg.eval.periodic_episodes, cfg.eval.first_seed),

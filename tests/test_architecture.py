@@ -31,7 +31,9 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("runtime", ("drivefx_core.runtime", "drivefx_core.runtime.*", "drivefx_core.speed",
                  "drivefx_core.optim")),
     ("sb3", ("drivefx_core.extractor", "drivefx_core.progress", "drivefx_core.castcache")),
-    ("api", ("drivefx_core", "drivefx_core.testing", "drivefx_core.contract_targets")),
+    # the contract kit, and what it measures on a network: the signal check and learning diagnostics
+    ("api", ("drivefx_core", "drivefx_core.testing", "drivefx_core.contract_targets",
+             "drivefx_core.signalcheck", "drivefx_core.diagnostics")),
     ("io", ("drivefx_core.config", "drivefx_core.provenance", "drivefx_core.studylock")),
     # the trial folder (names, checks, TrialFolder) sits with the evaluation: its checks read
     # evaluation records, and the untrained baseline writes through it

@@ -14,11 +14,18 @@ from rich.markup import escape
 from rich.table import Table
 
 from drivefx_core.contract_targets import ContractTarget, select_targets
-from drivefx_core.testing import CONTRACT_SHAPES, contract_checks, forward_check, iter_contract
+from drivefx_core.testing import (
+    CONTRACT_SHAPES,
+    SIGNAL_CHECK,
+    contract_checks,
+    forward_check,
+    iter_contract,
+)
 
 
 def check_rows(
-    targets: list[ContractTarget], *, ppo: bool = True, console: Console | None = None
+    targets: list[ContractTarget], *, ppo: bool = True, console: Console | None = None,
+    options: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """Run the contract on each target; one row per target with its checks' results."""
     rows = []
@@ -35,7 +42,7 @@ def check_rows(
         }
         if target.load_error is None:
             start = time.perf_counter()
-            row["checks"] = [r.to_dict() for r in iter_contract(target.name, ppo=ppo)]
+            row["checks"] = [r.to_dict() for r in iter_contract(target.name, ppo=ppo, **(options or {}))]
             row["seconds"] = round(time.perf_counter() - start, 3)
             row["passed"] = all(c["passed"] for c in row["checks"])
         if console is not None:  # progress: a contract takes seconds per extractor
@@ -63,6 +70,8 @@ def _header(check: str) -> str:
     for shape in CONTRACT_SHAPES:
         if check == forward_check(shape):
             return "forward\n" + "x".join(map(str, shape))
+    if check == SIGNAL_CHECK:
+        return "signal"
     return check.replace(" + ", "\n+ ")
 
 
@@ -84,22 +93,38 @@ def _table(rows: list[dict[str, Any]], checks: list[str]) -> Table:
     return table
 
 
+def _options(sets: tuple[str, ...]) -> dict[str, Any]:
+    from drivefx_core.config import parse_value
+    from drivefx_core.errors import ConfigError
+
+    out: dict[str, Any] = {}
+    for item in sets:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"--set {item!r} is not OPTION=VALUE; e.g. --set norm=freeze.")
+        out[key.strip()] = parse_value(value)
+    return out
+
+
 @click.command("check")
 @click.argument("names", nargs=-1)
 @click.option("--no-ppo", is_flag=True, help="Skip the PPO learn + save/load check (quicker).")
 @click.option(
     "--json", "as_json", is_flag=True, help="Print a JSON list of results instead of a table."
 )
-def check_command(names: tuple[str, ...], no_ppo: bool, as_json: bool) -> None:
+@click.option("--set", "sets", multiple=True, metavar="OPTION=VALUE",
+              help="An extractor option for every check, e.g. --set norm=freeze (repeatable).")
+def check_command(names: tuple[str, ...], no_ppo: bool, as_json: bool, sets: tuple[str, ...]) -> None:
     """Run the extractor contract on NAMES (names or fnmatch patterns, e.g. 'sam*'; default all).
 
     Exits with status 1 when any check fails; broken plugins count as failures.
     Authors can run the same checks as tests: `pytest --drivefx-contract`.
     """
+    options = _options(sets)
     targets = select_targets(list(names) or ["*"])  # unknown names: one-line error, exit 2
     err = Console(stderr=True, log_path=False)
     with nullcontext() if as_json else err.status("running the contract..."):
-        rows = check_rows(targets, ppo=not no_ppo, console=None if as_json else err)
+        rows = check_rows(targets, ppo=not no_ppo, console=None if as_json else err, options=options)
     failed = [r for r in rows if not r["passed"]]
     if as_json:
         click.echo(json.dumps(rows, indent=2))

@@ -18,6 +18,9 @@ EVAL_CURVE_FILE = "eval_curve.csv"
 PROGRESS_FILE = "progress.csv"
 PROGRESS_BEFORE_FILE = "progress.resumed.csv"
 ERROR_FILE = "error.txt"
+#: learning diagnostics (drivefx_core.diagnostics): one row per update, and every layer now and then
+DIAGNOSTICS_FILE = "diagnostics.csv"
+DIAGNOSTICS_LAYERS_FILE = "diagnostics_layers.csv"
 CHECKPOINT_DIR = "checkpoints"
 DAMAGED_DIR = "damaged"
 
@@ -25,17 +28,19 @@ DAMAGED_DIR = "damaged"
 TRIAL_FILE_NAMES: tuple[str, ...] = (
     CONFIG_FILE, STATUS_FILE, EVALUATION_FILE, UNTRAINED_FILE, MODEL_FILE, VERSIONS_FILE,
     COMMAND_FILE, EVAL_CURVE_FILE, PROGRESS_FILE, PROGRESS_BEFORE_FILE, ERROR_FILE,
+    DIAGNOSTICS_FILE, DIAGNOSTICS_LAYERS_FILE,
 )
 #: the small files of a trial (no model, no checkpoints): what ``drivefx export`` copies
 SMALL_FILES: tuple[str, ...] = (
     CONFIG_FILE, VERSIONS_FILE, STATUS_FILE, COMMAND_FILE, EVALUATION_FILE, UNTRAINED_FILE,
-    EVAL_CURVE_FILE, PROGRESS_FILE, ERROR_FILE,
+    EVAL_CURVE_FILE, PROGRESS_FILE, ERROR_FILE, DIAGNOSTICS_FILE, DIAGNOSTICS_LAYERS_FILE,
 )
 #: status.json states
 RUNNING, DONE, FAILED, INTERRUPTED = "running", "done", "failed", "interrupted"
 
 __all__ = [
-    "CHECKPOINT_DIR", "COMMAND_FILE", "CONFIG_FILE", "DAMAGED_DIR", "DONE", "ERROR_FILE",
+    "CHECKPOINT_DIR", "COMMAND_FILE", "CONFIG_FILE", "DAMAGED_DIR", "DIAGNOSTICS_FILE",
+    "DIAGNOSTICS_LAYERS_FILE", "DONE", "ERROR_FILE",
     "EVALUATION_FILE", "EVAL_CURVE_FILE", "FAILED", "INTERRUPTED", "MODEL_FILE", "PROGRESS_BEFORE_FILE",
     "PROGRESS_FILE", "RUNNING", "SMALL_FILES", "STATUS_FILE", "TRIAL_FILE_NAMES", "UNTRAINED_FILE",
     "VERSIONS_FILE",
