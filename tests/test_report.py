@@ -21,6 +21,7 @@ from click.testing import CliRunner
 from PIL import Image
 
 from drivefx_core.study import compare
+from drivefx_core.trialfolder import sha256_file
 from tests.test_study import EXTRACTORS, STEPS, _overrides, _set_args
 
 pytestmark = pytest.mark.slow  # trains PPO for real
@@ -502,6 +503,10 @@ def test_report_shows_mean_median_and_iqm_of_seven_skewed_seeds(study, tmp_path)
                 ep["episode_return"] = SKEWED["return"][arm][seed]
                 ep["survival_s"] = SKEWED["survival_s"][arm][seed]
             (folder / "evaluation.json").write_text(json.dumps(ev))
+            # written as a trial writes it: its checksum recorded (else the report refuses it, DM14r)
+            status = json.loads((folder / "status.json").read_text())
+            status["checksums"]["evaluation.json"] = sha256_file(folder / "evaluation.json")
+            (folder / "status.json").write_text(json.dumps(status))
             trials.append({**template, "seed": seed, "folder": f"{arm}/seed_{seed}"})
     record.update(trials=trials, seeds=list(range(n)))
     (s / "study.json").write_text(json.dumps(record))

@@ -58,7 +58,7 @@ def test_dm19_truncated_model_is_skipped_by_robustness_in_one_line(study):
     plan = plan_robustness(study, perturb=["noise=1"], episodes=1)
     (line,) = _skipped(plan)
     assert "nature_cnn seed 0 skipped" in _one_line(line) and "model.zip" in line
-    assert "checksum differs" in line and "rerun the compare" in line
+    assert "checksum differs" in line and "rerun the train/compare" in line
     assert {(t["label"], t["seed"]) for t in plan.trials} == {("nature_cnn", 1), ("sam_msnet", 0), ("sam_msnet", 1)}
 
 

@@ -42,11 +42,11 @@ from drivefx_core.trialfolder.names import (
 
 #: what a rerun of compare does about each damaged file of a finished trial
 _REPAIR = {
-    STATUS_FILE: "rerun the compare/train command that made it: it rebuilds status.json (nothing retrained)",
-    EVALUATION_FILE: "rerun the compare/train command that made it: it re-evaluates from model.zip",
-    MODEL_FILE: "rerun the compare/train command that made it: it retrains from the newest checkpoint "
+    STATUS_FILE: "rerun the train/compare command that made it: it rebuilds status.json (nothing retrained)",
+    EVALUATION_FILE: "rerun the train/compare command that made it: it re-evaluates from model.zip",
+    MODEL_FILE: "rerun the train/compare command that made it: it retrains the model from the trial's newest checkpoint "
                 "(the damaged file is kept)",
-    CONFIG_FILE: "rerun the compare/train command that made it: it rewrites config.json from the "
+    CONFIG_FILE: "rerun the train/compare command that made it: it rewrites config.json from the "
                  "requested settings (nothing retrained)",
 }
 
