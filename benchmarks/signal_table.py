@@ -58,13 +58,40 @@ def main() -> None:
             {"frames": f"paper {args.size}x{args.size} {args.scaling} px/m, 64",
              "thresholds": {"min_spread": MIN_SPREAD, "min_gradient_ratio": MIN_GRADIENT_RATIO},
              "rows": rows}, indent=1))
-        lines = ["| extractor | norm | spread acting | spread learning | min gradient/weight (layer) | first layer | passes |",
-                 "|---|---|---:|---:|---|---:|---|"]
-        for r in rows:
-            lines.append(f"| {r['extractor']} | {r['norm']} | {r['spread_acting']:.3g} | {r['spread_learning']:.3g} | "
-                         f"{r['min_gradient_ratio']:.2g} ({r['min_gradient_layer']}) | "
-                         f"{r['first_layer_gradient_ratio']:.2g} | {'yes' if r['passed'] else '**no**'} |")
-        out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+        out.with_suffix(".md").write_text(markdown(rows))
+        print(compact(rows))
+
+
+def markdown(rows: list[dict]) -> str:
+    """The table docs/extractors.md shows."""
+    lines = ["| extractor | norm | spread acting | spread learning | feature scale | "
+             "min gradient/weight (layer) | first layer | passes |",
+             "|---|---|---:|---:|---:|---|---:|---|"]
+    for r in rows:
+        lines.append(f"| {r['extractor']} | {r['norm']} | {r['spread_acting']:.3g} | {r['spread_learning']:.3g} | "
+                     f"{r['feature_scale']:.2g} | {r['min_gradient_ratio']:.2g} ({r['min_gradient_layer']}) | "
+                     f"{r['first_layer_gradient_ratio']:.2g} | {'yes' if r['passed'] else '**no**'} |")
+    return "\n".join(lines) + "\n"
+
+
+def compact(rows: list[dict]) -> str:
+    """One row per extractor: the default's numbers, and whether each other mode passes."""
+    by = {}
+    for r in rows:
+        by.setdefault(r["extractor"], {})[r["norm"]] = r
+    modes = [m for m in ("freeze", "group", "train") if any(m in v for v in by.values())]
+    lines = ["| extractor | spread | feature scale | min gradient/weight | " + " | ".join(modes) + " |",
+             "|---|---:|---:|---:|" + "---|" * len(modes)]
+    for name, m in by.items():
+        d = m.get("calibrate") or next(iter(m.values()))
+        cells = []
+        for mode in modes:
+            r = m.get(mode)
+            cells.append("-" if r is None else ("pass" if r["passed"] else
+                         f"**fails** ({r['feature_scale']:.1g} scale, {r['min_gradient_ratio']:.1g} grad)"))
+        lines.append(f"| {name} | {min(d['spread_acting'], d['spread_learning']):.2g} | {d['feature_scale']:.2g} | "
+                     f"{d['min_gradient_ratio']:.2g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":
