@@ -99,13 +99,19 @@ class LaneKeeper:
 # -- evaluation ---------------------------------------------------------------------------
 
 
+def _eval_seed_list(config: Mapping[str, Any]) -> list[int]:
+    cfg = Config.from_dict(dict(config))
+    return eval_seeds(cfg.eval.episodes, cfg.eval.first_seed)
+
+
 def _env_and_seeds(config: Mapping[str, Any]) -> tuple[Any, list[int], bool, str]:
     cfg = Config.from_dict(dict(config))
     env = make_env(cfg.env.scenario, **env_options(cfg.env.stack_size, cfg.env.config))
     return env, eval_seeds(cfg.eval.episodes, cfg.eval.first_seed), cfg.eval.deterministic, cfg.env.scenario
 
 
-def evaluate_baseline(name: str, config: Mapping[str, Any], seed: int = 0) -> dict[str, Any]:
+def evaluate_baseline(name: str, config: Mapping[str, Any], seed: int = 0,
+                      on_episode: Any = None) -> dict[str, Any]:
     """Evaluate the scripted baseline ``name`` (``random``/``lane_keeper``) on the eval races.
 
     :param config: a study's (resolved) config dict: scenario, env settings, eval seeds.
@@ -117,13 +123,15 @@ def evaluate_baseline(name: str, config: Mapping[str, Any], seed: int = 0) -> di
     env, seeds, deterministic, scenario = _env_and_seeds(config)
     try:
         policy = RandomSteering(env.action_space, seed) if name == "random" else LaneKeeper(env)
-        ev = evaluate(policy, scenario, seeds=seeds, env=env, deterministic=deterministic)
+        ev = evaluate(policy, scenario, seeds=seeds, env=env, deterministic=deterministic,
+                      on_episode=on_episode)
     finally:
         env.close()
     return {**ev.to_dict(), "baseline": name, "seed": int(seed)}
 
 
-def evaluate_untrained(model: Any, trial_out: str | Path, config: Mapping[str, Any], env: Any) -> dict[str, Any]:
+def evaluate_untrained(model: Any, trial_out: str | Path, config: Mapping[str, Any], env: Any,
+                       on_episode: Any = None) -> dict[str, Any]:
     """Evaluate a trial's network before it learns; write ``<trial>/evaluation_untrained.json``.
 
     Called by the trial on a fresh start (never on resume: the step-0 weights are gone),
@@ -132,7 +140,7 @@ def evaluate_untrained(model: Any, trial_out: str | Path, config: Mapping[str, A
     """
     cfg = Config.from_dict(dict(config))
     ev = evaluate(model, cfg.env.scenario, seeds=eval_seeds(cfg.eval.episodes, cfg.eval.first_seed),
-                  env=env, deterministic=cfg.eval.deterministic)
+                  env=env, deterministic=cfg.eval.deterministic, on_episode=on_episode)
     record = {**ev.to_dict(), "timesteps": 0, "baseline": "untrained"}
     TrialFolder(trial_out).write_untrained(record)
     return record
@@ -157,12 +165,13 @@ def baseline_settings(config: Mapping[str, Any]) -> dict[str, Any]:
             "gains": [LOOKAHEAD_M, HEADING_GAIN, LATERAL_GAIN]}
 
 
-def ensure_baselines(study: str | Path, log: Any = None) -> dict[str, Any]:
+def ensure_baselines(study: str | Path, log: Any = None, on_episode: Any = None) -> dict[str, Any]:
     """Compute (or reuse) the scripted baselines of a study; returns ``baselines.json``'s dict.
 
     ``random`` is evaluated once per study seed, ``lane_keeper`` once. Entries already
     cached with the same settings are kept, so an interrupted or extended study only
-    computes what is new.
+    computes what is new. ``on_episode(done, total)``: episodes computed so far of those
+    to compute (first called with 0 before any runs; progress bars).
     """
     study = Path(study)
     record = read_json(study / "study.json") or {}
@@ -177,6 +186,16 @@ def ensure_baselines(study: str | Path, log: Any = None) -> dict[str, Any]:
     runs: dict[str, dict[str, Any]] = {k: v for k, v in (cache.get("runs") or {}).items()
                                        if isinstance(v, dict)}
     wanted = [("random", int(s)) for s in record.get("seeds", [])] + [("lane_keeper", 0)]
+    per_run = len(_eval_seed_list(config))
+    todo = sum(f"{name}/{seed}" not in runs for name, seed in wanted) * per_run
+    done = [0]
+
+    def episode(*_args: Any) -> None:
+        done[0] += 1
+        on_episode(done[0], todo)
+
+    if on_episode is not None and todo:
+        on_episode(0, todo)
     for name, seed in wanted:
         key = f"{name}/{seed}"
         if key in runs:
@@ -184,7 +203,7 @@ def ensure_baselines(study: str | Path, log: Any = None) -> dict[str, Any]:
         if log:
             log(f"baseline {LABELS[name]}" + (f" (random stream {seed})" if name == "random" else ""))
         try:
-            runs[key] = evaluate_baseline(name, config, seed)
+            runs[key] = evaluate_baseline(name, config, seed, episode if on_episode is not None else None)
         except Exception as exc:  # e.g. a scenario without steering: recorded, not retried
             first = first_line(exc)
             runs[key] = {"baseline": name, "seed": seed, "error": f"{type(exc).__name__}: {first}"}

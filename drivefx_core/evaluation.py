@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -189,6 +189,7 @@ def evaluate(
     env: Any = None,
     env_options: Mapping[str, Any] | None = None,
     deterministic: bool = True,
+    on_episode: Callable[[EpisodeRecord], None] | None = None,
 ) -> Evaluation:
     """Run ``episodes`` races of ``scenario`` with ``model`` and measure them.
 
@@ -199,6 +200,7 @@ def evaluate(
     :param env: an env to reuse (built with ``make_env(scenario, **env_options)`` otherwise).
     :param env_options: ``make_env`` options (``stack_size``, ``config``) the model was trained with.
     :param deterministic: deterministic actions (the default, as in the paper's races).
+    :param on_episode: called with each episode's record as it ends (progress bars).
     """
     sc = get_scenario(scenario) if isinstance(scenario, str) else scenario
     if seeds is None:
@@ -213,7 +215,11 @@ def evaluate(
         env = make_env(sc.name, **dict(env_options or {}))
     freq = policy_frequency(env, sc)
     try:
-        records = [run_episode(model, env, s, freq, deterministic) for s in seeds]
+        records = []
+        for s in seeds:
+            records.append(run_episode(model, env, s, freq, deterministic))
+            if on_episode is not None:
+                on_episode(records[-1])
     finally:
         if own_env:
             env.close()

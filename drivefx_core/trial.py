@@ -62,7 +62,7 @@ from drivefx_core.extractor import (
 from drivefx_core.interrupt import Interrupted, stop_on_signals
 from drivefx_core.interrupt import describe as describe_interrupt
 from drivefx_core.interrupt import received as received_signal
-from drivefx_core.progress import RichProgressCallback, progress_enabled
+from drivefx_core.progress import RichProgressCallback, evaluating, progress_enabled
 from drivefx_core.provenance import (
     atomic_save_model,
     atomic_write_json,
@@ -446,8 +446,9 @@ class PeriodicEval(BaseCallback):
         if self.freq and self.num_timesteps - self.last >= self.freq:
             self.last = self.num_timesteps
             t0 = time.perf_counter()
-            ev = evaluate(self.model, self.trial.scenario, seeds=self.seeds, env=self.env,
-                          deterministic=self.deterministic)
+            with evaluating(self.trial.progress, "periodic", len(self.seeds)) as on_episode:
+                ev = evaluate(self.model, self.trial.scenario, seeds=self.seeds, env=self.env,
+                              deterministic=self.deterministic, on_episode=on_episode)
             self.trial.add_curve_row(self.num_timesteps, ev, "periodic")
             self.logger.record("eval/mean_return", ev.mean_return)
             self.logger.record("eval/mean_survival_s", ev.mean_survival_s)
@@ -575,7 +576,8 @@ class _TrialRun:
         """Evaluate the network before learning: evaluation_untrained.json and the curve's step 0."""
         t0 = time.perf_counter()
         self.write_status(phase="evaluating untrained")
-        record = evaluate_untrained(model, self.out, self.spec.config, eval_env)
+        with self.progress_bar().evaluating("untrained", self.cfg.eval.episodes) as on_episode:
+            record = evaluate_untrained(model, self.out, self.spec.config, eval_env, on_episode)
         self.add_curve_row(0, Evaluation.from_dict(record), "untrained", 0.0)
         self.write_status(untrained_eval_seconds=round(time.perf_counter() - t0, 3))
 
@@ -769,11 +771,8 @@ class _TrialRun:
 
     def callbacks(self) -> CallbackList:
         """bf16 casts once per rollout, checkpoints, periodic evaluation and the progress bar of ``learn``."""
-        spec, cfg = self.spec, self.cfg
-        self.progress = RichProgressCallback(
-            cfg.train.steps, spec.description or f"{spec.label or spec.extractor} seed {spec.seed}",
-            enabled=spec.progress and cfg.train.progress and progress_enabled(),
-        )
+        cfg = self.cfg
+        self.progress = self.progress_bar()
         self.checkpointer = AtomicCheckpoint(self, cfg.train.checkpoint_freq,
                                              cfg.train.keep_checkpoints, self.clock)
         self.cast_cache = RolloutCastCache()
@@ -788,13 +787,27 @@ class _TrialRun:
             self.progress,
         ])
 
+    def progress_bar(self) -> RichProgressCallback:
+        """The trial's progress line (every phase, one ETA: drivefx_core.progress), made once."""
+        if self.progress is None:
+            spec, cfg = self.spec, self.cfg
+            self.progress = RichProgressCallback(
+                cfg.train.steps, spec.description or f"{spec.label or spec.extractor} seed {spec.seed}",
+                enabled=spec.progress and cfg.train.progress and progress_enabled(),
+                final_episodes=cfg.eval.episodes, eval_freq=cfg.eval.freq,
+                periodic_episodes=cfg.eval.periodic_episodes,
+                rollout_size=cfg.ppo.n_steps * cfg.train.n_envs,
+            )
+        return self.progress
+
     def evaluate_final(self, model: Any, train_seconds: float, t_start: float) -> TrialResult:
         """The final evaluation on the fixed evaluation seeds: evaluation.json, status ``done``."""
         spec, cfg = self.spec, self.cfg
         self.write_status(phase="evaluating")
         t0 = time.perf_counter()
-        ev = evaluate(model, self.scenario, seeds=eval_seeds(cfg.eval.episodes, cfg.eval.first_seed),
-                      env=self.eval_env, deterministic=cfg.eval.deterministic)
+        with self.progress_bar().evaluating("final", cfg.eval.episodes) as on_episode:
+            ev = evaluate(model, self.scenario, seeds=eval_seeds(cfg.eval.episodes, cfg.eval.first_seed),
+                          env=self.eval_env, deterministic=cfg.eval.deterministic, on_episode=on_episode)
         eval_seconds = time.perf_counter() - t0
         self.add_curve_row(int(model.num_timesteps), ev, "final", train_seconds)
         model_sha = sha256_file(self.out / MODEL_FILE)
@@ -851,7 +864,7 @@ class _TrialRun:
     def close(self) -> None:
         """Stop the progress bar, close the logger and the envs (also after an error)."""
         if self.progress is not None:
-            self.progress.on_training_end()  # stops the bar if learn() did not get to it
+            self.progress.stop()  # the trial's line stays on screen as it ended
         if self.logger is not None:
             with contextlib.suppress(Exception):
                 self.logger.close()

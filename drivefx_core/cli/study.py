@@ -168,9 +168,11 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
         robustness_after_compare(plan.out)
     if click.get_current_context().meta.get("drivefx.report", True):  # --no-report skips it
         try:  # never fails the compare: report_after_compare prints a warning instead
+            from drivefx_core.progress import phase_bar
             from drivefx_core.report import report_after_compare
 
-            report_after_compare(plan.out)
+            with phase_bar("report", enabled=progress):
+                report_after_compare(plan.out)
         except Exception as exc:
             click.echo(f"Warning: no report ({type(exc).__name__}: {exc}).", err=True)
     if summary.missing:

@@ -18,6 +18,7 @@ from drivefx_core.errors import (
 )
 from drivefx_core.executors import Executor, LocalExecutor, resolve_executor
 from drivefx_core.interrupt import stop_on_signals
+from drivefx_core.progress import phase_bar
 from drivefx_core.study.plan import plan_study, plan_train
 from drivefx_core.study.record import StudyPlan, write_study_record
 from drivefx_core.study.resume import study_lock
@@ -45,7 +46,8 @@ def run_study(
         with stop_on_signals(), study_lock(plan.out):
             try:
                 executor.run(plan.specs, on_result)
-                _scripted_baselines(plan.out)
+                _scripted_baselines(plan.out, progress=any(s.progress for s in plan.specs)
+                                    and plan.config.train.progress)
             except BaseException:
                 with contextlib.suppress(Exception):  # best effort: the first error is what counts
                     summarize(plan.out).write()
@@ -60,10 +62,11 @@ def run_study(
     return summary
 
 
-def _scripted_baselines(out: Path) -> None:
+def _scripted_baselines(out: Path, progress: bool = False) -> None:
     """Random-steering and lane-keeper rows (cached in baselines.json); a failure only warns."""
     try:
-        ensure_baselines(out)
+        with phase_bar("scripted baselines", total=0, enabled=progress) as bar:
+            ensure_baselines(out, on_episode=bar.update)
     except Exception as exc:  # a baseline must never cost a finished study its summary
         import warnings
 
