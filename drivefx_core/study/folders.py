@@ -9,6 +9,7 @@ from pathlib import Path
 from drivefx_core.config import Config
 from drivefx_core.errors import ConfigError
 from drivefx_core.provenance import read_json
+from drivefx_core.trialfolder import CONFIG_FILE, STATUS_FILE
 
 STUDY_FILE = "study.json"
 
@@ -69,6 +70,31 @@ def check_out_dir(out: str | os.PathLike, *, what: str = "output folder") -> Pat
             "choose another --out folder."
         ) from None
     return p
+
+
+def check_out_early(out: str | os.PathLike, *, what: str = "output folder") -> None:
+    """The refusals of an output path that need no plan, before any extractor is built (O02):
+    a file, under a file, an export, or a non-empty folder with no study or trial in it.
+    Creates nothing; :func:`check_out_dir` and the resume checks run after planning."""
+    p = Path(out).expanduser()
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{what} {str(p)!r} is a file, not a folder; pass a folder path with --out.")
+    parent = p
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(f"{what} {str(p)!r} cannot be created: {str(parent)!r} is a file.")
+    if not p.is_dir() or is_export(p) or (p / STUDY_FILE).exists() or (p / CONFIG_FILE).exists():
+        return  # the resume checks say what these are, with the plan's settings
+    try:
+        entries = [e for e in p.iterdir() if not e.name.startswith(".")]
+    except OSError:
+        return  # check_out_dir names what is wrong with it
+    if entries and not any(p.glob(f"*/seed_*/{STATUS_FILE}")):
+        raise ConfigError(
+            f"{what} {str(p)!r} is not empty and holds no drivefx study (study.json); "
+            "use a new or empty --out folder."
+        )
 
 
 def default_study_dir(config: Config) -> Path:

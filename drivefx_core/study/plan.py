@@ -27,7 +27,7 @@ from drivefx_core.provenance import (
 from drivefx_core.registry import get_registry
 from drivefx_core.scenarios import get_scenario
 from drivefx_core.speed import resolve_auto_options
-from drivefx_core.study.folders import check_out_arg, check_out_dir, default_study_dir
+from drivefx_core.study.folders import check_out_arg, check_out_dir, check_out_early, default_study_dir
 from drivefx_core.study.record import Arm, StudyPlan, recorded_speed_decisions
 from drivefx_core.study.resume import check_existing_study
 from drivefx_core.study.settings import ConfigSource, build_config, study_settings
@@ -109,6 +109,7 @@ def plan_study(
     if out is None:
         out = default_study_dir(cfg)
     out_p = Path(out).expanduser()
+    check_out_early(out_p)  # before any extractor is built (O02: was 14 s for a wrong --out)
     recorded = recorded_speed_decisions(out_p)
     arms: list[Arm] = []
     pre_args: dict[str, bool | None] = {}
