@@ -425,6 +425,12 @@ class PhaseBar:
         if self._progress is not None:
             self._progress.update(self._task, completed=done, **({"total": total} if total else {}))
 
+    def advance(self, *_args: Any) -> None:
+        """One more done (an ``on_episode`` hook)."""
+        self.done = getattr(self, "done", 0) + 1
+        if self._progress is not None:
+            self._progress.update(self._task, completed=self.done)
+
     def stop(self) -> None:
         if self._progress is not None:
             task = self._progress.tasks[0]

@@ -38,3 +38,41 @@ def test_o02_a_wrong_out_is_refused_before_any_extractor_is_built(tmp_path, no_e
         plan_study(["nature_cnn"], steps=128, seeds=1, out=out)
     if kind == "under_a_file":
         assert not out.exists()
+
+
+# -- evaluate: progress and an estimate for long evaluations (E06, H04b), its title (H05) ------
+
+TINY = ["ppo.n_steps=64", "ppo.n_epochs=1", "eval.episodes=1", "eval.freq=0", "env.config.duration=5",
+        "env.config.observation.observation_shape=[64, 64]", "train.checkpoint_freq=0",
+        "train.torch_threads=1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_trial(tmp_path_factory):
+    from drivefx_core.study.run import train
+
+    out = tmp_path_factory.mktemp("weak") / "seed_0"
+    res = train("nature_cnn", steps=64, seed=0, out=out, sets=TINY)
+    assert res.done
+    return out
+
+
+def test_h05_e06_evaluate_in_a_terminal_shows_episodes_and_a_one_line_title(tiny_trial):
+    from test_progress_phases import _frames, _run_in_pty
+
+    frames = [f for _, f in _frames(_run_in_pty(["evaluate", str(tiny_trial), "--episodes", "3"], columns=80))]
+    assert any("evaluating seed_0" in f and "3/3 episodes" in f for f in frames), frames
+    assert f"{tiny_trial}: 3 episodes of paper (deterministic)" in "\n".join(frames) or \
+        any(f.endswith("3 episodes of paper (deterministic)") for f in frames), frames
+    one = [f for _, f in _frames(_run_in_pty(["evaluate", str(tiny_trial), "--episodes", "1"], columns=200))]
+    assert any(f.endswith(": 1 episode of paper (deterministic)") for f in one), one
+
+
+def test_e06_a_long_evaluation_off_a_terminal_says_what_it_will_cost(capsys):
+    from drivefx_core.progress import PhaseBar
+    from drivefx_core.study.evaluate import _Estimate
+
+    hook = _Estimate(100_000_000, PhaseBar("evaluating", enabled=False), say=True, say_after_s=0.0)
+    hook()
+    err = capsys.readouterr().err
+    assert "evaluating 100,000,000 episodes: the first took" in err and "in all (Ctrl-C stops it)" in err

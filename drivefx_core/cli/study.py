@@ -204,8 +204,11 @@ def evaluate_command(run, episodes, out, scenario, perturb):
         ev, cond = evaluate_run_under(run, scenario, perturb, positive_int(episodes, "--episodes"), out)
         condition = f", {cond.id}"
     else:
-        ev = evaluate_run(run, episodes=positive_int(episodes, "--episodes"), out=out)
-    table = Table(title=f"{run}: {ev.n_episodes} episodes of {ev.scenario}{condition} (deterministic)")
+        ev = evaluate_run(run, episodes=positive_int(episodes, "--episodes"), out=out, progress=True)
+    # the title on its own line: a table title wraps at the table's width, mid-phrase (H05)
+    click.echo(f"{run}: {ev.n_episodes} episode{'' if ev.n_episodes == 1 else 's'} of {ev.scenario}"
+               f"{condition} (deterministic)")
+    table = Table()
     for h in ("seed", "steps", "survival s", "return", "end"):
         table.add_column(h, justify="right")
     for e in ev.episodes:

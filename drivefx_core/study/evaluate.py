@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import sys
+import time
 from pathlib import Path
 
 from drivefx_core.config import Config
@@ -14,13 +16,33 @@ from drivefx_core.errors import (
 from drivefx_core.evaluation import env_options, eval_seeds, evaluate
 from drivefx_core.extractor import loading_saved_model
 from drivefx_core.numbers import check_positive_int
+from drivefx_core.progress import PhaseBar, format_seconds, phase_bar
 from drivefx_core.provenance import atomic_write_json
 from drivefx_core.study.folders import STUDY_FILE, check_out_dir, export_source, is_export
 from drivefx_core.trialfolder import TrialFolder
 
 
+class _Estimate:
+    """Per episode: the progress bar; off a terminal, one line with the cost of a long
+    evaluation once its first episode has been timed."""
+
+    def __init__(self, n: int, bar: PhaseBar, say: bool, say_after_s: float = 10.0) -> None:
+        self.n, self.bar, self.say, self.say_after_s = n, bar, say, say_after_s
+        self.t0, self.done = time.monotonic(), 0
+
+    def __call__(self, _record: object = None) -> None:
+        self.done += 1
+        self.bar.advance()
+        if self.say and self.done == 1 and self.bar._progress is None and self.n > 1:
+            each = time.monotonic() - self.t0
+            if each * self.n > self.say_after_s:
+                print(f"evaluating {self.n:,} episodes: the first took {each:.1f} s, so about "
+                      f"{format_seconds(each * self.n)} in all (Ctrl-C stops it).", file=sys.stderr, flush=True)
+
+
 def evaluate_run(
-    run: str | os.PathLike, episodes: int | None = None, out: str | os.PathLike | None = None
+    run: str | os.PathLike, episodes: int | None = None, out: str | os.PathLike | None = None,
+    progress: bool = False,
 ):
     """Evaluate ``run``'s ``model.zip`` on its scenario and evaluation seeds (``drivefx evaluate``)."""
     from stable_baselines3 import PPO
@@ -69,11 +91,12 @@ def evaluate_run(
             f"{str(model_path)!r} cannot be loaded ({type(exc).__name__}: {first[:200]}); rerun the "
             "train/compare command that made it to retrain it from its newest checkpoint."
         ) from None
-    ev = evaluate(
-        model, cfg.env.scenario, seeds=eval_seeds(n, cfg.eval.first_seed),
-        env_options=env_options(cfg.env.stack_size, cfg.env.config),
-        deterministic=cfg.eval.deterministic,
-    )
+    with phase_bar(f"evaluating {Path(run).name or run}", total=n, enabled=progress) as bar:
+        ev = evaluate(
+            model, cfg.env.scenario, seeds=eval_seeds(n, cfg.eval.first_seed),
+            env_options=env_options(cfg.env.stack_size, cfg.env.config),
+            deterministic=cfg.eval.deterministic, on_episode=_Estimate(n, bar, progress),
+        )
     if out is not None:
         atomic_write_json(out, {**ev.to_dict(), "run": str(run), "extractor": meta.get("extractor"),
                                 "seed": meta.get("seed")})
