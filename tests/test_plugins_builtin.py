@@ -22,7 +22,7 @@ from torch import nn
 
 from drivefx_core import DrivefxError, build_extractor, get_registry
 from drivefx_core.errors import UnknownExtractorError
-from drivefx_plugins import classic, sam_msnet, timm_models, torchvision_models
+from drivefx_plugins import classic, sam_autograd, sam_msnet, timm_models, torchvision_models
 from drivefx_plugins.sam_msnet import SamBlock, SpatialAttention
 
 SAM_NAMES = ("sam_msnet", "sam_msnet_nosam", "sam_msnet_3x3", "sam_msnet_7x7")
@@ -122,7 +122,7 @@ def test_sam_channel_pool_matches_autograd_exactly_with_ties(dtype, channels_las
             x = x.contiguous(memory_format=torch.channels_last)
         g = torch.randint(-3, 4, (shape[0], 2, *shape[2:])).to(dtype)
         x1, x2 = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
-        got = sam_msnet._ChannelMeanMax.apply(x1)
+        got = sam_autograd._ChannelMeanMax.apply(x1)
         want = torch.cat([x2.mean(1, keepdim=True), x2.max(1, keepdim=True).values], 1)
         assert torch.equal(got, want)
         (gx1,) = torch.autograd.grad(got, x1, g)
@@ -135,7 +135,7 @@ def test_sam_bf16_channel_mean_is_bit_identical_to_mean(channels):
     torch.manual_seed(1)
     for scale in (1e-3, 1.0, 1e3):
         x = (torch.randn(4, channels, 19, 17) * scale).bfloat16()
-        assert torch.equal(sam_msnet._channel_mean(x), x.mean(1, keepdim=True))
+        assert torch.equal(sam_autograd._channel_mean(x), x.mean(1, keepdim=True))
 
 
 @pytest.mark.parametrize("channels_last", [False, True])
@@ -147,9 +147,9 @@ def test_sam_same_conv_gradients_match_conv2d(channels_last):
     w = torch.randn(1, 2, 7, 7, dtype=torch.float64, requires_grad=True)
     b = torch.randn(1, dtype=torch.float64, requires_grad=True)
     x.requires_grad_(True)
-    assert torch.autograd.gradcheck(sam_msnet._SameConv.apply, (x, w, b))
+    assert torch.autograd.gradcheck(sam_autograd._SameConv.apply, (x, w, b))
     g = torch.randn(2, 1, 9, 8, dtype=torch.float64)
-    got = torch.autograd.grad(sam_msnet._SameConv.apply(x, w, b), (x, w, b), g)
+    got = torch.autograd.grad(sam_autograd._SameConv.apply(x, w, b), (x, w, b), g)
     want = torch.autograd.grad(F.conv2d(x, w, b, padding=3), (x, w, b), g)
     for a, e in zip(got, want, strict=True):
         torch.testing.assert_close(a, e)
@@ -174,14 +174,14 @@ def test_sam_fused_attention_and_pool_match_the_formula_with_ties(channels_last,
     w = torch.randn(1, 2, 7, 7, dtype=torch.float64, requires_grad=True)
     b = torch.randn(1, dtype=torch.float64, requires_grad=True)
     f1, f2 = f.clone().requires_grad_(True), f.clone().requires_grad_(True)
-    got = sam_msnet._AttendAndPool.apply(f1, w, b)
+    got = sam_autograd._AttendAndPool.apply(f1, w, b)
     want = _reference_attend_and_pool(f2, w, b)
     torch.testing.assert_close(got, want)
     g = torch.randn_like(want)
     for a, e in zip(torch.autograd.grad(got, (f1, w, b), g),
                     torch.autograd.grad(want, (f2, w, b), g), strict=True):
         torch.testing.assert_close(a, e)
-    assert torch.autograd.gradcheck(sam_msnet._AttendAndPool.apply,
+    assert torch.autograd.gradcheck(sam_autograd._AttendAndPool.apply,
                                     (torch.randn(2, 3, 5, 6, dtype=torch.float64, requires_grad=True), w, b))
 
 
@@ -192,10 +192,10 @@ def test_sam_half_precision_gather_and_unique_scatter_are_exact(dtype):
     _, idx = F.max_pool2d(x.float(), 2, return_indices=True)  # unique per plane
     idx3 = idx.view(3, 4, -1)
     x3 = x.view(3, 4, -1)
-    assert torch.equal(sam_msnet._gather(x3, 2, idx3), x3.gather(2, idx3))
+    assert torch.equal(sam_autograd._gather(x3, 2, idx3), x3.gather(2, idx3))
     src = torch.randn(idx3.shape).to(dtype)
     got, want = x3.clone(), x3.clone()
-    sam_msnet._add_at_unique(got, 2, idx3, src)
+    sam_autograd._add_at_unique(got, 2, idx3, src)
     want.scatter_add_(2, idx3, src)
     assert torch.equal(got, want)
 
@@ -240,9 +240,9 @@ def test_sam_hooks_on_the_attention_get_the_map_and_the_same_output():
 
 def test_sam_channel_pool_gradcheck():
     x = torch.randn(2, 4, 5, 3, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(sam_msnet._ChannelMeanMax.apply, (x,))
+    assert torch.autograd.gradcheck(sam_autograd._ChannelMeanMax.apply, (x,))
     xc = torch.randn(2, 4, 5, 3, dtype=torch.float64).contiguous(memory_format=torch.channels_last)
-    assert torch.autograd.gradcheck(sam_msnet._ChannelMeanMax.apply, (xc.requires_grad_(True),))
+    assert torch.autograd.gradcheck(sam_autograd._ChannelMeanMax.apply, (xc.requires_grad_(True),))
 
 
 def test_sam_msnet_variants_registered_with_expected_options():

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from drivefx_core import ConfigError
-from drivefx_plugins import sam_kernels, sam_msnet
+from drivefx_plugins import sam_autograd, sam_kernels, sam_msnet
 from drivefx_plugins.sam_msnet import SamBlock, SamMsNet
 
 #: what building the kernels needs (ninja comes with drivefx's dependencies; the compiler does not)
@@ -60,7 +60,7 @@ def reference(f, w, b):
 
 
 def cpp(ops):
-    return lambda f, w, b: sam_msnet._AttendAndPoolCpu.apply(f, w, b, ops)
+    return lambda f, w, b: sam_autograd._AttendAndPoolCpu.apply(f, w, b, ops)
 
 
 def attention_weights(dtype=torch.float64, seed=0):
@@ -111,7 +111,7 @@ def test_kernels_match_the_torch_ops_in_float32(ops, channels_last):
     w, b = attention_weights(torch.float32, seed=3)
     g = torch.randn(4, 8, 15, 14)
     got = grads(cpp(ops), f, w, b, g)
-    want = grads(sam_msnet._AttendAndPool.apply, f, w, b, g)
+    want = grads(sam_autograd._AttendAndPool.apply, f, w, b, g)
     for x, y in zip(got, want, strict=True):
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5)
 
@@ -126,7 +126,7 @@ def test_kernels_in_half_precision_are_as_close_to_float64_as_the_torch_ops(ops,
     exact = grads(reference, f.double(), w.detach().double().requires_grad_(True),
                   b.detach().double().requires_grad_(True), g.double())
     mine = grads(cpp(ops), f, w, b, g)
-    torch_ops = grads(sam_msnet._AttendAndPool.apply, f, w, b, g)
+    torch_ops = grads(sam_autograd._AttendAndPool.apply, f, w, b, g)
     for name, e, m, t in zip(("out", "f", "w", "b"), exact, mine, torch_ops, strict=True):
         assert m.dtype == dtype, name
         err_mine = (m.double() - e).abs().max().item()
@@ -141,9 +141,9 @@ def test_float32_maps_under_bf16_autocast_stay_float32(ops):
     f = torch.randn(2, 8, 12, 12)
     w, b = attention_weights(torch.float32, seed=8)
     with torch.autocast("cpu", torch.bfloat16):
-        out = sam_msnet._attend_and_pool(f, w, b)
+        out = sam_autograd._attend_and_pool(f, w, b)
     assert out.dtype == torch.float32
-    torch.testing.assert_close(out, sam_msnet._AttendAndPool.apply(f, w, b))
+    torch.testing.assert_close(out, sam_autograd._AttendAndPool.apply(f, w, b))
 
 
 def test_kernels_propagate_nan_like_the_torch_ops(ops):
