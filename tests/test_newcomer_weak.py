@@ -76,3 +76,33 @@ def test_e06_a_long_evaluation_off_a_terminal_says_what_it_will_cost(capsys):
     hook()
     err = capsys.readouterr().err
     assert "evaluating 100,000,000 episodes: the first took" in err and "in all (Ctrl-C stops it)" in err
+
+
+def test_k02_a_rerun_with_nothing_to_do_keeps_an_up_to_date_report(tmp_path, monkeypatch):
+    import drivefx_core.report as report
+    from tiny_studies import invoke_cli, set_args
+
+    out = tmp_path / "study"
+    args = ["compare", "nature_cnn", "--steps", "64", "--seeds", "1", "--out", str(out), *set_args(TINY)]
+    first = invoke_cli(*args)
+    assert first.exit_code == 0, first.output
+    index = out / "report" / "index.html"
+    assert index.is_file()
+
+    def rebuilt(*_a, **_k):
+        raise AssertionError("the report was rebuilt although nothing ran")
+
+    monkeypatch.setattr(report, "report_after_compare", rebuilt)
+    again = invoke_cli(*args)
+    assert again.exit_code == 0, again.output
+    assert "0 to run" in again.output and "up to date" in again.output, again.output
+    # a newer trial file (a repair, a rerun that trained) makes it stale again
+    evaluation = next(out.glob("*/seed_0/evaluation.json"))
+    import os
+    import time
+
+    later = time.time() + 5
+    os.utime(evaluation, (later, later))
+    from drivefx_core.cli.study import _report_up_to_date
+
+    assert _report_up_to_date(out) is None

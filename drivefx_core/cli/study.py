@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
 from typing import Any
 
 import click
@@ -166,7 +167,10 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
         from drivefx_core.cli.robustness import robustness_after_compare
 
         robustness_after_compare(plan.out)
-    if click.get_current_context().meta.get("drivefx.report", True):  # --no-report skips it
+    fresh = _report_up_to_date(plan.out) if todo == 0 and not plan.repairs else None
+    if fresh is not None and click.get_current_context().meta.get("drivefx.report", True):
+        click.echo(f"Report: {fresh} (up to date: nothing ran; `drivefx report {plan.out}` rebuilds it)")
+    elif click.get_current_context().meta.get("drivefx.report", True):  # --no-report skips it
         try:  # never fails the compare: report_after_compare prints a warning instead
             from drivefx_core.progress import phase_bar
             from drivefx_core.report import report_after_compare
@@ -181,6 +185,24 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
             f"{len(summary.missing)} trial(s) not done: {lines}; see summary.md and each error.txt, "
             "then rerun the same command to retry them."
         )
+
+
+def _report_up_to_date(study: Path) -> Path | None:
+    """``report/index.html`` when it is newer than everything it is built from (K02: a rerun with
+    nothing to do rebuilt it, GIFs included, in longer than the trials took); else None."""
+    from drivefx_core.report import default_report_dir
+
+    index = default_report_dir(study) / "index.html"
+    try:
+        built = index.stat().st_mtime
+        # the trials' files, the baselines and the robustness matrix; not study.json or the
+        # summary, which every run rewrites from the same trials
+        inputs = [p for p in study.glob("*/seed_*/*") if p.is_file()]
+        inputs += [p for p in (study / "baselines.json", *study.glob("robustness/*.json")) if p.is_file()]
+        newest = max((p.stat().st_mtime for p in inputs), default=float("inf"))
+    except OSError:
+        return None
+    return index if newest <= built else None
 
 
 @click.command("evaluate")
