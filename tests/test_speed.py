@@ -20,6 +20,7 @@ from drivefx_core import policy_kwargs
 from drivefx_core import speed as speed_mod
 from drivefx_core.errors import ConfigError
 from drivefx_core.extractor import DrivefxExtractor, build_extractor
+from drivefx_core.runtime import decide  # where the speed decisions look their helpers up
 from drivefx_core.speed import (
     SPEED_DEFAULTS,
     bf16_supported,
@@ -154,8 +155,8 @@ def test_resolve_speed_reports_what_runs():
 
 
 def test_auto_calibrates_once_then_reuses_the_cache(cache_dir, monkeypatch):
-    monkeypatch.setattr(speed_mod, "CALIBRATION_BATCH", 8)  # small and quick
-    monkeypatch.setattr(speed_mod, "CALIBRATION_REPEATS", 1)
+    monkeypatch.setattr(decide, "CALIBRATION_BATCH", 8)  # small and quick
+    monkeypatch.setattr(decide, "CALIBRATION_REPEATS", 1)
     ext = build_extractor("nature_cnn", SPACE, precision="auto", channels_last="auto")
     assert ext.speed_settings is None  # "auto" waits for the input's device
     kw = dict(obs_shape=(1, 64, 64), precision="auto", channels_last="auto", device="cpu",
@@ -179,7 +180,7 @@ def test_auto_calibrates_once_then_reuses_the_cache(cache_dir, monkeypatch):
     def no_calibration(*a, **k):
         raise AssertionError("calibrated again instead of using the cache")
 
-    monkeypatch.setattr(speed_mod, "calibrate", no_calibration)
+    monkeypatch.setattr(decide, "calibrate", no_calibration)
     again = resolve_speed("nature_cnn", **kw)
     assert again["source"] == "cache"
     assert speed_kwargs(again) == speed_kwargs(first)
@@ -188,7 +189,7 @@ def test_auto_calibrates_once_then_reuses_the_cache(cache_dir, monkeypatch):
     assert ext.speed_settings["source"] == "cache"
     assert speed_kwargs(ext.speed_settings) == speed_kwargs(first)
     # another shape is another decision; recalibrate=True measures again
-    monkeypatch.setattr(speed_mod, "calibrate", lambda *a, **k: {"precision": "fp32", "channels_last": True})
+    monkeypatch.setattr(decide, "calibrate", lambda *a, **k: {"precision": "fp32", "channels_last": True})
     other = resolve_speed("nature_cnn", **{**kw, "obs_shape": (2, 64, 64)})
     assert other["source"] == "calibrated" and other["channels_last"] is True
     assert resolve_speed("nature_cnn", **kw, recalibrate=True)["source"] == "calibrated"
@@ -196,7 +197,7 @@ def test_auto_calibrates_once_then_reuses_the_cache(cache_dir, monkeypatch):
 
 
 def test_auto_never_tries_bf16_without_native_support(monkeypatch):
-    monkeypatch.setattr(speed_mod, "bf16_supported", lambda device="cpu": False)
+    monkeypatch.setattr(decide, "bf16_supported", lambda device="cpu": False)
     assert speed_mod.candidates("auto", False, "cpu") == [("fp32", False)]
     s = resolve_speed("nature_cnn", (1, 64, 64), "auto", False, "cpu")
     assert s["source"] == "only-candidate" and s["precision"] == "fp32"
@@ -205,7 +206,7 @@ def test_auto_never_tries_bf16_without_native_support(monkeypatch):
 
 def test_calibration_keeps_the_baseline_unless_clearly_faster(monkeypatch):
     times = {"fp32": [1.0], "fp32+channels_last": [0.97]}  # 3% faster: within the margin
-    monkeypatch.setattr(speed_mod, "interleaved", lambda fns, repeats, device, warmup=1: times)
+    monkeypatch.setattr(decide, "interleaved", lambda fns, repeats, device, warmup=1: times)
     cal = speed_mod.calibrate("nature_cnn", (1, 64, 64), [("fp32", False), ("fp32", True)], "cpu", batch_size=4)
     assert (cal["precision"], cal["channels_last"]) == ("fp32", False)
     times["fp32+channels_last"] = [0.5]

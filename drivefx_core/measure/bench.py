@@ -3,7 +3,7 @@
 Everything here measures; nothing is estimated. Timings use
 ``time.perf_counter`` around the work, with ``torch.cuda.synchronize`` before
 and after on CUDA, warm-up calls first, and the median of the repetitions.
-Competing candidates are timed round-robin (:func:`drivefx_core.speed.interleaved`)
+Competing candidates are timed round-robin (:func:`drivefx_core.runtime.timing.interleaved`)
 so a noisy neighbour slows them alike: compare ratios from one run, never
 absolute numbers across runs.
 
@@ -54,11 +54,10 @@ from drivefx_core.extractor import build_extractor, policy_kwargs
 from drivefx_core.introspect import count_parameters, flops_per_observation
 from drivefx_core.options import PAPER_OBS_SHAPE, check_fused_adam, check_speed_options
 from drivefx_core.registry import get_registry
-from drivefx_core.scenarios import get_scenario, make_vec_env
-from drivefx_core.scenarios.rendering import ensure_headless_video_driver
-from drivefx_core.speed import (
+from drivefx_core.runtime import (
     SPEED_DEFAULTS,
     interleaved,
+    latency_fn,
     machine_info,
     policy_speed_kwargs,
     resolve_device,
@@ -69,6 +68,8 @@ from drivefx_core.speed import (
     time_call,
     train_step_fn,
 )
+from drivefx_core.scenarios import get_scenario, make_vec_env
+from drivefx_core.scenarios.rendering import ensure_headless_video_driver
 
 #: What ``drivefx bench`` measures without names: the paper's four and NatureCNN.
 DEFAULT_EXTRACTORS: tuple[str, ...] = (
@@ -119,25 +120,6 @@ def median(xs: Sequence[float]) -> float:
 
 
 # -- extractor measurements ----------------------------------------------------------------
-
-
-def latency_fn(module, obs_shape: Sequence[int], device: Any) -> Callable[[], Any]:
-    """A closure doing one batch-1 forward under ``no_grad`` in eval mode."""
-    import torch
-
-    dev = resolve_device(device)
-    module.to(dev)
-    x = torch.rand((1, *obs_shape)).to(dev)
-
-    def fwd() -> Any:
-        was = module.training
-        module.eval()
-        with torch.no_grad():
-            out = module(x)
-        module.train(was)
-        return out
-
-    return fwd
 
 
 def measure_memory(
@@ -238,7 +220,7 @@ def bench_extractor(
 ) -> dict[str, Any]:
     """Parameters, FLOPs, batch-1 latency, training throughput and peak memory of one extractor.
 
-    ``speed``: the resolved speed settings (:func:`~drivefx_core.speed.resolve_speed`),
+    ``speed``: the resolved speed settings (:func:`~drivefx_core.runtime.decide.resolve_speed`),
     default fp32 / NCHW / eager.
     """
     dev = resolve_device(device)
