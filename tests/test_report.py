@@ -88,11 +88,12 @@ def test_every_figure_is_a_real_image(report, study):
 def test_html_is_self_contained(report, study):
     html = (study / "report" / "index.html").read_text()
     srcs = re.findall(r'<img src="([^"]+)"', html)
-    assert len(srcs) == 5  # 3 PNG figures + 2 GIFs
+    assert len(srcs) == 6  # 4 PNG figures (learning curves, scores, diagnostics, attention) + 2 GIFs
     assert all(s.startswith(("data:image/png;base64,", "data:image/gif;base64,")) for s in srcs)
     assert "http://" not in html and "https://" not in html and "<script" not in html
     md = (study / "report" / "report.md").read_text()
-    for name in ("learning_curves.png", "scores.png", "attention_sam_msnet.png", "episode_sam_msnet.gif"):
+    for name in ("learning_curves.png", "scores.png", "diagnostics.png", "attention_sam_msnet.png",
+                 "episode_sam_msnet.gif"):
         assert f"]({name})" in md
 
 
@@ -539,3 +540,17 @@ def test_report_shows_mean_median_and_iqm_of_seven_skewed_seeds(study, tmp_path)
     poi = {(p["x"], p["y"]): p for p in rec["metrics"]["survival_s"]["probability_of_improvement"]}
     assert poi[tuple(EXTRACTORS)]["p_x_better"] == pytest.approx(want)
     assert not any(w.startswith("Fewer than 3 seeds") for w in rec["warnings"])
+
+
+def test_learning_diagnostics_come_from_the_trials_files(report, study):
+    """Each arm's signal at step 0 (status.json), diagnostics.csv and progress.csv, nothing recomputed."""
+    _, rec = report
+    diag = rec["diagnostics"]
+    assert diag["recorded"] is True and diag["figure"] == "diagnostics.png"
+    for arm in diag["arms"]:
+        assert arm["signal"]["recorded"] == len(arm["seeds"]) and arm["signal"]["passed"] is True
+        assert arm["values"]["grad_ratio_first"]["first"] > 0
+        assert arm["values"]["train/approx_kl"]["end"] is not None
+        assert "curves" not in arm  # drawn in the figure, not copied into report.json
+    md = (study / "report" / "report.md").read_text()
+    assert "## Learning diagnostics" in md and "first layer grad/weight" in md

@@ -237,6 +237,17 @@ def build_report(
     figures["scores"] = {**meta, "file": "scores.png"}
     files += [out_p / "learning_curves.png", out_p / "scores.png"]
 
+    say("learning diagnostics (from the trials' files)")
+    from drivefx_core.report.diagnostics import diagnostics_figure, diagnostics_record
+
+    diagnostics = diagnostics_record(data)
+    diag_file = diagnostics_figure(diagnostics, out_p)
+    if diag_file:
+        diagnostics["figure"] = diag_file
+        files.append(out_p / diag_file)
+    for arm in diagnostics["arms"]:
+        arm.pop("curves")  # in the figure; report.json keeps the per-arm numbers
+
     media_rec: dict[str, Any] = {}
     if media:
         media_rec, media_warn, media_files, media_figs = _media(data, out_p, say)
@@ -281,6 +292,7 @@ def build_report(
         "missing": [{"label": t.label, "seed": t.seed, "state": t.state, "reason": t.reason,
                      "folder": t.rel_folder} for t in data.missing],
         "cost": costs,
+        "diagnostics": diagnostics,
         "figures": figures,
         "media": media_rec if media else "skipped (--no-media)",
         "warnings": warnings,

@@ -177,6 +177,9 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
     else:
         b.append(("p", "None: every trial of the study finished."))
 
+    from drivefx_core.report.diagnostics import diagnostics_blocks
+
+    b += diagnostics_blocks(rec.get("diagnostics"))
     # -- provenance
     b.append(("h2", "Versions and commands"))
     b.append(("table", ["package", "version"], [[k, ", ".join(v)] for k, v in rec["versions"].items()]))
