@@ -112,6 +112,7 @@ class TrainConfig:
     progress: bool = True  # rich progress bar (only on a terminal)
     torch_threads: int = 0  # 0 = torch's default
     allocator: str = DEFAULT_ALLOCATOR  # "keep": reuse freed memory (drivefx_core.allocator)
+    vec_env: str = "subproc"  # n_envs > 1: "subproc" (a process per env) or "dummy" (in-process)
 
 
 @dataclass
@@ -145,7 +146,9 @@ ALL_SECTIONS = (*SECTIONS, "extractors")
 
 # Keys that change nothing a trial computes: left out of fingerprints.
 COSMETIC_KEYS = {
-    "train": ("checkpoint_freq", "keep_checkpoints", "progress", "torch_threads", "allocator"),
+    # vec_env: same episodes either way (where envs run, not what they compute)
+    "train": ("checkpoint_freq", "keep_checkpoints", "progress", "torch_threads", "allocator",
+              "vec_env"),
 }
 
 # PPO keywords drivefx sets itself, with where the user sets them instead.
@@ -498,6 +501,7 @@ _CONVERTERS: dict[str, dict[str, Any]] = {
         "progress": _as_bool,
         "torch_threads": _as_int,
         "allocator": _as_str,
+        "vec_env": _as_str,
     },
     "eval": {
         "episodes": _as_int,
@@ -546,6 +550,7 @@ def _check_ranges(c: Config) -> None:
     _check(t.keep_checkpoints >= 1, "train.keep_checkpoints", ">= 1", t.keep_checkpoints)
     _check(t.torch_threads >= 0, "train.torch_threads", ">= 0 (0 = torch default)", t.torch_threads)
     check_allocator(t.allocator)
+    _check(t.vec_env in ("subproc", "dummy"), "train.vec_env", "'subproc' or 'dummy'", t.vec_env)
     _check(e.episodes >= 1, "eval.episodes", ">= 1", e.episodes)
     _check(e.freq >= 0, "eval.freq", ">= 0 (0 = no periodic evaluation)", e.freq)
     _check(e.periodic_episodes >= 1, "eval.periodic_episodes", ">= 1", e.periodic_episodes)

@@ -715,7 +715,8 @@ class _TrialRun:
 
         spec, cfg = self.spec, self.cfg
         opts = env_options(cfg.env.stack_size, cfg.env.config)
-        self.vec_env = make_vec_env(self.scenario, cfg.train.n_envs, seed=train_env_seed(spec.seed), **opts)
+        self.vec_env = make_vec_env(self.scenario, cfg.train.n_envs, seed=train_env_seed(spec.seed),
+                                    vec_env=cfg.train.vec_env, **opts)
         model, resumed_from, before = self.build_or_load(self.vec_env)
         if self.note is not None and self.note.startswith("retrain"):
             self.note += (f" from checkpoint step {resumed_from:,}" if resumed_from

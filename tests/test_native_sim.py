@@ -136,3 +136,126 @@ def test_roads_without_exact_native_code_stay_stock(name):
     env.reset(seed=0)
     assert not isinstance(env.unwrapped.road, NativeRoadMixin)
     env.step(env.action_space.sample())
+
+
+def _all_stock(name: str, config: dict):
+    """``make(backend)``: "highway" is stock highway-env throughout (no fast drawing or look-ups)."""
+    def make(backend):
+        fast = backend == "native"
+        return make_env(name, config={**config, "backend": backend, "fast_render": fast,
+                                      "fast_lanes": fast})
+    return make
+
+
+@pytest.mark.parametrize("config, seed", [(PROTOCOL, 2024), ({}, 8080)])
+def test_everything_fast_equals_all_stock_code(config, seed):
+    """Native simulation, cached road stripes and vehicle sprites, memoised reward terms
+    against stock highway-env's own simulation and drawing, whole episodes with resets."""
+    result = compare_backends(_all_stock("paper", config), steps=120, seed=seed,
+                              actions_seed=seed, scale=0.5)
+    assert result.identical, (result.difference, result.where)
+    assert result.episodes >= 2
+
+
+def _traffic_frames(monkeypatch, wrong=None, steps=150, scaling=2.0):
+    """Vehicle layers drawn by fast_render.display_traffic and by stock, per step."""
+    import pygame
+    from highway_env.road.graphics import RoadGraphics
+
+    from drivefx_core.scenarios import fast_render
+
+    if wrong is not None:
+        monkeypatch.setattr(fast_render, *wrong)
+    env = make_env("paper", config={"observation": {"observation_shape": [64, 64],
+                                                    "scaling": scaling}})
+    env.reset(seed=77)
+    rng = np.random.default_rng(77)
+    surf = env.unwrapped.observation_type.viewer.sim_surface
+    differing = 0
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step(rng.uniform(-0.6, 0.6, (1,)).astype(np.float32))
+        if term or trunc:
+            env.reset()
+        frames = []
+        for draw in (lambda: RoadGraphics.display_traffic(env.unwrapped.road, surf, 15, True),
+                     lambda: fast_render.display_traffic(env.unwrapped.road, surf, 15, True)):
+            surf.fill((0, 0, 0))
+            draw()
+            frames.append(pygame.surfarray.array3d(surf))
+        differing += not np.array_equal(*frames)
+    return differing
+
+
+@pytest.mark.parametrize("scaling", [2.0, 5.5])
+def test_vehicle_sprites_are_stock_pixels(monkeypatch, scaling):
+    assert _traffic_frames(monkeypatch, scaling=scaling) == 0
+
+
+def test_a_wrong_sprite_key_is_detected(monkeypatch):
+    """A rotation memo keyed on the angle rounded to 1 degree draws other pixels."""
+    from drivefx_core.scenarios import fast_render
+
+    rotation = fast_render._rotation
+    fast_render._SPRITES.clear()
+    wrong = ("_rotation", lambda image, key, angle: rotation(image, key, float(round(angle))))
+    assert _traffic_frames(monkeypatch, wrong=wrong, steps=60) > 0
+    fast_render._SPRITES.clear()
+
+
+def test_reward_terms_memo_equals_fresh_terms():
+    env = make_env("paper", config={**PROTOCOL, "backend": "native"})
+    env.reset(seed=5)
+    u = env.unwrapped
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        action = rng.uniform(-1, 1, (1,)).astype(np.float32)
+        _, reward, term, trunc, info = env.step(action)
+        assert u._terms_memo is None  # only within a step
+        assert info["reward_terms"] == u._compute_paper_terms(action)
+        assert reward == info["paper_reward"] == u._paper_reward(action)
+        assert info["stock_reward"] == u._stock_reward(action)
+        if term or trunc:
+            env.reset()
+
+
+def test_dummy_vec_env_steps_as_subproc():
+    """train.vec_env='dummy': both envs in this process, the same episodes as SubprocVecEnv."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    with pytest.raises(ConfigError, match="vec_env"):
+        make_vec_env("paper", n_envs=2, vec_env="threads")
+    dummy = make_vec_env("paper", n_envs=2, seed=21, vec_env="dummy", config=PROTOCOL)
+    subproc = make_vec_env("paper", n_envs=2, seed=21, start_method="fork", config=PROTOCOL)
+    try:
+        assert isinstance(dummy, DummyVecEnv) and dummy.num_envs == 2
+        assert np.array_equal(dummy.reset(), subproc.reset())
+        rng = np.random.default_rng(21)
+        dones = 0
+        for _ in range(40):
+            actions = rng.uniform(-1, 1, (2, 1)).astype(np.float32)
+            obs_d, rew_d, done_d, info_d = dummy.step(actions)
+            obs_s, rew_s, done_s, info_s = subproc.step(actions)
+            assert np.array_equal(obs_d, obs_s)
+            assert rew_d.dtype == rew_s.dtype == np.float64  # PPO bootstraps on these
+            assert np.array_equal(rew_d, rew_s) and np.array_equal(done_d, done_s)
+            for a, b in zip(info_d, info_s, strict=True):
+                assert a["reward_terms"] == b["reward_terms"]
+                assert a["termination_reason"] == b["termination_reason"]
+                assert np.array_equal(a.get("terminal_observation", 0), b.get("terminal_observation", 0))
+            dones += int(done_d.sum())
+        assert dones >= 2
+    finally:
+        dummy.close()
+        subproc.close()
+
+
+def test_train_vec_env_is_a_cosmetic_config_key():
+    from drivefx_core.config import Config, fingerprint_settings
+
+    assert Config.from_dict({}).train.vec_env == "subproc"
+    dummy = Config.from_dict({"train": {"n_envs": 2, "vec_env": "dummy"}})
+    assert dummy.train.vec_env == "dummy"
+    subproc = Config.from_dict({"train": {"n_envs": 2}})
+    assert fingerprint_settings(dummy) == fingerprint_settings(subproc)  # same episodes
+    with pytest.raises(ConfigError, match="train.vec_env"):
+        Config.from_dict({"train": {"vec_env": "threads"}})

@@ -323,7 +323,11 @@ class DrivefxEnvMixin:
         if self._constructed:  # the first reset by the caller uses the seed up (or overrides it)
             self._pending_seed = None
         self._episode_steps = 0
-        obs, info = super().reset(seed=seed, options=options)  # type: ignore[misc]
+        self._terms_memo = []
+        try:
+            obs, info = super().reset(seed=seed, options=options)  # type: ignore[misc]
+        finally:
+            self._terms_memo = None
         self._max_steps = steps_for(self.config["duration"], self.config["policy_frequency"])
         buffer = self.observation_type.obs
         buffer[:-1] = buffer[-1]  # start with a full stack of the first frame, not black frames
@@ -348,14 +352,22 @@ class DrivefxEnvMixin:
             install_native(self.road)
         self.n_opponents = len([v for v in self.road.vehicles if v not in self.controlled_vehicles])
         self._paint_vehicles()
+        if self._terms_memo:  # a new scene: no terms of the old one
+            self._terms_memo.clear()
 
     def _simulate(self, action=None) -> None:
+        if self._terms_memo:  # terms of the state before the simulation are stale
+            self._terms_memo.clear()
         super()._simulate(action)  # type: ignore[misc]
         self._paint_vehicles()  # vehicles spawned since the last step (intersection)
 
     def step(self, action):
         self._episode_steps += 1
-        obs, reward, terminated, truncated, info = super().step(action)  # type: ignore[misc]
+        self._terms_memo = []  # set after the simulation: see _simulate
+        try:
+            obs, reward, terminated, truncated, info = super().step(action)  # type: ignore[misc]
+        finally:
+            self._terms_memo = None
         terminated, truncated = bool(terminated), bool(truncated)
         reason = None
         if terminated:
@@ -396,8 +408,26 @@ class DrivefxEnvMixin:
     def _paper_weights(self) -> Mapping[str, float]:
         return PAPER_REWARD
 
+    #: the last ``(action, terms)`` of :meth:`_paper_terms` within one step or reset
+    #: (None outside them): reward, ``info`` and stock's reward read the same terms
+    _terms_memo: list | None = None
+
     def _paper_terms(self, action: Any) -> dict[str, float]:
-        """The paper's reward terms, unweighted (same keys in every scenario)."""
+        """The paper's reward terms, unweighted (same keys in every scenario).
+
+        Within one :meth:`step` or :meth:`reset` (nothing moves between the reward
+        and ``info``) the terms of the same action object are computed once.
+        """
+        memo = self._terms_memo
+        if memo is not None:
+            if memo and memo[0] is action:
+                return dict(memo[1])
+            terms = self._compute_paper_terms(action)
+            memo[:] = [action, terms]
+            return dict(terms)
+        return self._compute_paper_terms(action)
+
+    def _compute_paper_terms(self, action: Any) -> dict[str, float]:
         vehicle = self.vehicle
         _, lateral = vehicle.lane.local_coordinates(vehicle.position)
         cost = self._paper_weights()["lane_centering_cost"]

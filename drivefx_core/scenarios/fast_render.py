@@ -50,10 +50,11 @@ import numpy as np
 import pygame
 from highway_env.envs.common.graphics import EnvViewer, ObservationGraphics
 from highway_env.envs.common.observation import GrayscaleObservation
-from highway_env.road.graphics import LaneGraphics, RoadGraphics
+from highway_env.road.graphics import LaneGraphics, RoadGraphics, WorldSurface
 from highway_env.road.lane import AbstractLane, CircularLane, LineType, SineLane, StraightLane
 from highway_env.vehicle.graphics import VehicleGraphics
 
+from drivefx_core.scenarios.native_lanes import geometry_of, local_coordinates
 from drivefx_core.scenarios.options import config_flag
 
 #: Env config key that switches fast rendering on.
@@ -62,6 +63,8 @@ FAST_RENDER_KEY = "fast_render"
 #: Static road geometries kept per process (one per distinct road and stripe style).
 MEMO_SIZE = 16
 _MEMO: OrderedDict[tuple, StaticRoad] = OrderedDict()
+#: stripe windows whose world segments a StaticRoad keeps (a few KB each)
+SEGMENT_MEMO_SIZE = 4096
 
 
 def _lanes(road: Any) -> list[AbstractLane]:
@@ -185,6 +188,9 @@ class StaticRoad:
         self.length = np.asarray(length, dtype=np.float64)
         self.params = np.asarray(params, dtype=np.float64).reshape(len(side_lane), 9)
         self._steps: dict[int, np.ndarray] = {}
+        self._segments: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        #: native geometry of each lane (None: stock ``local_coordinates``)
+        self.geometry = [geometry_of(lane) for lane in self.lanes]
 
     @staticmethod
     def _params(lane: AbstractLane, kind: int) -> list[float]:
@@ -229,6 +235,49 @@ class StaticRoad:
             lat = lat + amp * np.sin(puls * s + phase)
         return sx + s * dx + lat * lx, sy + s * dy + lat * ly
 
+    def _world_segments(self, near: list[int], s0: np.ndarray, stripes_count: int) -> np.ndarray:
+        """World ends ``(x0, y0, x1, y1)`` of every stripe stock draws for the lanes ``near``.
+
+        They depend on the stripe windows ``s0`` only (not on the origin's fraction), so they
+        are computed once per window set and kept (:data:`SEGMENT_MEMO_SIZE`); the same
+        arrays, from the same float expressions, as computing them every frame.
+        """
+        key = (stripes_count, tuple(near), tuple(s0[near].tolist()))
+        memo = self._segments
+        world = memo.get(key)
+        if world is not None:
+            memo.move_to_end(key)
+            return world
+        steps = self._steps.get(stripes_count)
+        if steps is None:
+            steps = self._steps[stripes_count] = np.arange(stripes_count) * self.spacing
+        near_mask = np.zeros(len(self.lanes), dtype=bool)
+        near_mask[near] = True
+        chosen = near_mask[self.side_lane]
+        segments: list[np.ndarray] = []
+        for kind in (_STRAIGHT, _SINE, _CIRCULAR):
+            idx = np.flatnonzero(chosen & (self.side_kind == kind))
+            if not len(idx):
+                continue
+            # stock striped_line / continuous_curve and draw_stripes, for many sides at once
+            starts = s0[self.side_lane[idx]][:, None] + steps
+            ends = starts + self.extent[idx][:, None]
+            lane_length = self.length[idx][:, None]
+            starts = np.clip(starts, 0, lane_length)
+            ends = np.clip(ends, 0, lane_length)
+            drawn = np.abs(starts - ends) > 0.5 * self.stripe_length
+            lat = self.lat[idx][:, None]
+            p = self.params[idx]
+            x0, y0 = self._positions(kind, p, starts, lat)
+            x1, y1 = self._positions(kind, p, ends, lat)
+            segments.append(np.stack([x0[drawn], y0[drawn], x1[drawn], y1[drawn]], axis=1))
+        world = np.concatenate(segments) if len(segments) > 1 else segments[0]
+        world.setflags(write=False)
+        memo[key] = world
+        while len(memo) > SEGMENT_MEMO_SIZE:
+            memo.popitem(last=False)
+        return world
+
     # ----------------------------------------------------------------- paint
     def paint(self, surface: Any) -> int:
         """Draw the road on ``surface`` as ``RoadGraphics.display`` does; return lines drawn."""
@@ -252,49 +301,26 @@ class StaticRoad:
             & np.all(self.bbox_lo[ids] <= view_hi, axis=1)
         ].tolist()
         s0 = np.zeros(len(self.lanes))
+        geometry = self.geometry
+        ox, oy = float(origin[0]), float(origin[1])
         for i in {*near, *self.line_lanes}:
-            lane = self.lanes[i]
+            g = geometry[i]
             # stock LaneGraphics.display: the stripe window follows the surface origin
-            s_origin, _ = lane.local_coordinates(origin)
+            # (native_lanes gives stock's local_coordinates bit for bit on these lane types)
+            if g is not None:
+                s_origin = local_coordinates(g, ox, oy)[0]
+            else:
+                s_origin, _ = self.lanes[i].local_coordinates(origin)
             s0[i] = (int(s_origin) // spacing - stripes_count // 2) * spacing
             for side in self.line_sides.get(i, ()):
-                LaneGraphics.continuous_line(lane, surface, stripes_count, s0[i], side)
+                LaneGraphics.continuous_line(self.lanes[i], surface, stripes_count, s0[i], side)
         if not near:
             return 0
-        steps = self._steps.get(stripes_count)
-        if steps is None:
-            steps = self._steps[stripes_count] = np.arange(stripes_count) * spacing
-        near_mask = np.zeros(len(self.lanes), dtype=bool)
-        near_mask[near] = True
-        chosen = near_mask[self.side_lane]
-        segments: list[np.ndarray] = []
-        for kind in (_STRAIGHT, _SINE, _CIRCULAR):
-            idx = np.flatnonzero(chosen & (self.side_kind == kind))
-            if not len(idx):
-                continue
-            # stock striped_line / continuous_curve and draw_stripes, for many sides at once
-            starts = s0[self.side_lane[idx]][:, None] + steps
-            ends = starts + self.extent[idx][:, None]
-            lane_length = self.length[idx][:, None]
-            starts = np.clip(starts, 0, lane_length)
-            ends = np.clip(ends, 0, lane_length)
-            drawn = np.abs(starts - ends) > 0.5 * self.stripe_length
-            lat = self.lat[idx][:, None]
-            p = self.params[idx]
-            x0, y0 = self._positions(kind, p, starts, lat)
-            x1, y1 = self._positions(kind, p, ends, lat)
-            # stock WorldSurface.pos2pix: int((x - origin_x) * scaling), truncation toward zero
-            seg = np.stack(
-                [
-                    ((x0 - origin[0]) * scaling)[drawn],
-                    ((y0 - origin[1]) * scaling)[drawn],
-                    ((x1 - origin[0]) * scaling)[drawn],
-                    ((y1 - origin[1]) * scaling)[drawn],
-                ],
-                axis=1,
-            ).astype(np.int64)
-            segments.append(seg)
-        seg = np.concatenate(segments) if len(segments) > 1 else segments[0]
+        world = self._world_segments(near, s0, stripes_count)
+        # stock WorldSurface.pos2pix: int((x - origin_x) * scaling), truncation toward zero
+        seg = ((world - np.array([origin[0], origin[1], origin[0], origin[1]])) * scaling).astype(
+            np.int64
+        )
         xa, ya, xb, yb = seg.T
         outside = (
             ((xa < -margin) & (xb < -margin))
@@ -368,7 +394,7 @@ class FastEnvViewer(EnvViewer):
                     self.screen.blit(self.agent_surface, (0, self.config["screen_height"]))
                 else:
                     self.screen.blit(self.agent_surface, (self.config["screen_width"], 0))
-        RoadGraphics.display_traffic(
+        display_traffic(
             self.env.road,
             self.sim_surface,
             simulation_frequency=self.env.config["simulation_frequency"],
@@ -385,6 +411,155 @@ class FastEnvViewer(EnvViewer):
                 self.sim_surface, str(self.directory / f"highway-env_{self.frame}.png")
             )
             self.frame += 1
+
+
+# ------------------------------------------------------------------- vehicles
+#: sprites kept per process: unrotated vehicle surfaces and their rotations
+SPRITE_MEMO_SIZE = 1024
+_SPRITES: OrderedDict[tuple, Any] = OrderedDict()
+_TIRED = None  # (Vehicle, BicycleVehicle): the classes stock draws tires for
+
+
+def _memo_get(key: tuple) -> Any:
+    found = _SPRITES.get(key)
+    if found is not None:
+        _SPRITES.move_to_end(key)
+    return found
+
+
+def _memo_put(key: tuple, value: Any) -> Any:
+    _SPRITES[key] = value
+    while len(_SPRITES) > SPRITE_MEMO_SIZE:
+        _SPRITES.popitem(last=False)
+    return value
+
+
+def _rotation(image: Any, key: tuple, angle: float) -> tuple[Any, float, float, float, float]:
+    """Stock ``blit_rotate``'s rotated image and its offsets, for ``image`` (memo ``key``)."""
+    full = ("rot", key, angle)
+    found = _memo_get(full)
+    if found is not None:
+        return found
+    # VehicleGraphics.blit_rotate, the same pygame calls (origin_pos None)
+    w, h = image.get_size()
+    box = [pygame.math.Vector2(p) for p in [(0, 0), (w, 0), (w, -h), (0, -h)]]
+    box_rotate = [p.rotate(angle) for p in box]
+    min_x = min(box_rotate, key=lambda p: p[0])[0]
+    max_y = max(box_rotate, key=lambda p: p[1])[1]
+    origin_pos = w / 2, h / 2
+    pivot = pygame.math.Vector2(origin_pos[0], -origin_pos[1])
+    pivot_move = pivot.rotate(angle) - pivot
+    rotated = pygame.transform.rotate(image, angle)
+    return _memo_put(full, (rotated, origin_pos[0], origin_pos[1], min_x, max_y,
+                            pivot_move[0], pivot_move[1]))
+
+
+def _blit_rotate(surf: Any, image: Any, key: tuple, pos: Any, angle: float) -> None:
+    """``VehicleGraphics.blit_rotate(surf, image, pos, angle)``: the same blit."""
+    rotated, ox, oy, min_x, max_y, move_x, move_y = _rotation(image, key, angle)
+    surf.blit(rotated, (pos[0] - ox + min_x - move_x, pos[1] - oy - max_y + move_y))
+
+
+def _vehicle_sprite(v: Any, surface: Any, color: tuple, tires: bool) -> tuple[Any, tuple]:
+    """The unrotated surface stock ``VehicleGraphics.display`` builds for ``v``, memoised.
+
+    It depends on the pixel sizes (``surface.pix`` of the vehicle's length and
+    width), the colour and, for vehicles stock draws tires on, the steering angle;
+    the memo key is exactly those inputs, so a hit returns the same pixels.
+    """
+    pix = surface.pix
+    steering = v.action["steering"] if tires else None
+    key = ("vehicle", surface.scaling, v.LENGTH, v.WIDTH, color, tires, steering)
+    found = _memo_get(key)
+    if found is not None:
+        return found, key
+    cls = VehicleGraphics
+    tire_length, tire_width = 1, 0.3
+    headlight_length, headlight_width = 0.72, 0.6
+    length = v.LENGTH + 2 * tire_length
+    vehicle_surface = pygame.Surface((pix(length), pix(length)), flags=pygame.SRCALPHA)
+    rect = (pix(tire_length), pix(length / 2 - v.WIDTH / 2), pix(v.LENGTH), pix(v.WIDTH))
+    rect_headlight_left = (
+        pix(tire_length + v.LENGTH - headlight_length),
+        pix(length / 2 - (1.4 * v.WIDTH) / 3),
+        pix(headlight_length),
+        pix(headlight_width),
+    )
+    rect_headlight_right = (
+        pix(tire_length + v.LENGTH - headlight_length),
+        pix(length / 2 + (0.6 * v.WIDTH) / 5),
+        pix(headlight_length),
+        pix(headlight_width),
+    )
+    pygame.draw.rect(vehicle_surface, color, rect, 0)
+    pygame.draw.rect(vehicle_surface, cls.lighten(color), rect_headlight_left, 0)
+    pygame.draw.rect(vehicle_surface, cls.lighten(color), rect_headlight_right, 0)
+    pygame.draw.rect(vehicle_surface, cls.BLACK, rect, 1)
+    if tires:
+        tire_positions = [
+            [pix(tire_length), pix(length / 2 - v.WIDTH / 2)],
+            [pix(tire_length), pix(length / 2 + v.WIDTH / 2)],
+            [pix(length - tire_length), pix(length / 2 - v.WIDTH / 2)],
+            [pix(length - tire_length), pix(length / 2 + v.WIDTH / 2)],
+        ]
+        tire_key = ("tire", surface.scaling)
+        tire_surface = _memo_get(tire_key)
+        if tire_surface is None:
+            tire_surface = pygame.Surface((pix(tire_length), pix(tire_length)), pygame.SRCALPHA)
+            tire_rect = (0, pix(tire_length / 2 - tire_width / 2), pix(tire_length),
+                         pix(tire_width))
+            pygame.draw.rect(tire_surface, cls.BLACK, tire_rect, 0)
+            _memo_put(tire_key, tire_surface)
+        for tire_position, tire_angle in zip(tire_positions, [0, 0, steering, steering],
+                                             strict=True):
+            _blit_rotate(vehicle_surface, tire_surface, tire_key, tire_position,
+                         np.rad2deg(-tire_angle))
+    return _memo_put(key, vehicle_surface), key
+
+
+def display_vehicle(v: Any, surface: Any) -> None:
+    """Stock ``VehicleGraphics.display(v, surface, offscreen=True)``, with memoised sprites.
+
+    The same pygame surfaces, rotations and blits as stock: a sprite or rotation is
+    reused only for exactly the inputs stock builds it from (sizes, colour, tire
+    angle, rotation angle as the float pygame receives).
+    """
+    if not surface.is_visible(v.position):
+        return
+    global _TIRED
+    if _TIRED is None:
+        from highway_env.vehicle.dynamics import BicycleVehicle
+        from highway_env.vehicle.kinematics import Vehicle
+
+        _TIRED = (Vehicle, BicycleVehicle)
+    color = VehicleGraphics.get_color(v, False)
+    sprite, key = _vehicle_sprite(v, surface, color, type(v) in _TIRED)
+    h = v.heading if abs(v.heading) > 2 * np.pi / 180 else 0
+    position = [*surface.pos2pix(v.position[0], v.position[1])]
+    _blit_rotate(surface, sprite, key, position, np.rad2deg(-h))
+
+
+#: the stock functions display_vehicle stands for (a patched one is called instead)
+_STOCK_DISPLAY = VehicleGraphics.__dict__["display"]
+_STOCK_BLIT_ROTATE = VehicleGraphics.__dict__["blit_rotate"]
+_STOCK_PIX = WorldSurface.pix
+
+
+def display_traffic(road: Any, surface: Any, simulation_frequency: int, offscreen: bool) -> None:
+    """``RoadGraphics.display_traffic``, with :func:`display_vehicle` where it is exact."""
+    stock = (
+        not offscreen
+        or road.record_history
+        or VehicleGraphics.__dict__.get("display") is not _STOCK_DISPLAY
+        or VehicleGraphics.__dict__.get("blit_rotate") is not _STOCK_BLIT_ROTATE
+        or type(surface).pix is not _STOCK_PIX
+    )
+    if stock:
+        RoadGraphics.display_traffic(road, surface, simulation_frequency=simulation_frequency,
+                                     offscreen=offscreen)
+        return
+    for v in road.vehicles:
+        display_vehicle(v, surface)
 
 
 def integer_grey_weights(weights: Any) -> tuple[int, int, int] | None:

@@ -40,7 +40,12 @@ from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark
 
 from drivefx_core.errors import ConfigError
-from drivefx_core.scenarios.fast_lanes import MIN_INDEXED_LANES, IndexedRoad, lane_box
+from drivefx_core.scenarios.fast_lanes import (
+    MIN_INDEXED_LANES,
+    IndexedRoad,
+    lane_box,
+    on_lane_box,
+)
 from drivefx_core.scenarios.native_lanes import (
     LaneGeometry,
     distance_with_heading,
@@ -59,6 +64,7 @@ _tan, _arctan, _arcsin, _sin, _cos, _power = (
     np.tan, np.arctan, np.arcsin, np.sin, np.cos, np.power
 )
 _f64 = np.float64
+_NO_BOX = (-math.inf, -math.inf, math.inf, math.inf)
 
 
 def backend_of(config: Any) -> str:
@@ -103,26 +109,32 @@ class _RoadCache:
         self.pruned = len(self.lanes) >= MIN_INDEXED_LANES and all(
             box is not None for _, _, box in self.lanes
         )
-        self.search: dict[tuple[Any, bool], list[tuple[LaneGeometry, float]]] = {}
+        self.search: dict[tuple[Any, bool], list[tuple[LaneGeometry, float, tuple]]] = {}
+        #: lane index -> its position in ``lanes`` (stock's graph order)
+        self.position_of = {index: i for i, (index, _, _) in enumerate(self.lanes)}
 
     def of(self, lane: Any) -> LaneGeometry:
         return self.geometry[id(lane)]
 
-    def search_lanes(self, lane_index: Any, connected: bool) -> list[tuple[LaneGeometry, float]]:
-        """Stock neighbour_vehicles' ``lanes_offsets`` for ``lane_index``, as geometries."""
+    def search_lanes(self, lane_index: Any, connected: bool) -> list[tuple[LaneGeometry, float, tuple]]:
+        """Stock neighbour_vehicles' ``lanes_offsets`` for ``lane_index``: geometry, offset, box.
+
+        The box is fast_lanes' :func:`on_lane_box` (every point ``on_lane(margin=1)``
+        accepts lies in it; an unbounded lane gets an infinite box).
+        """
         key = (lane_index, connected)
         found = self.search.get(key)
         if found is None:
             graph = self.network.graph
             lane = self.network.get_lane(lane_index)
-            found = [(self.of(lane), 0)]
+            lanes = [(lane, 0)]
             if connected:
                 _from, _to, _id = lane_index
                 for next_lanes in graph.get(_to, {}).values():
                     if _id < len(next_lanes):
-                        found.append((self.of(next_lanes[_id]), lane.length))
+                        lanes.append((next_lanes[_id], lane.length))
                     elif next_lanes:
-                        found.append((self.of(next_lanes[0]), lane.length))
+                        lanes.append((next_lanes[0], lane.length))
                 for to_dict in graph.values():
                     if _from in to_dict:
                         prev_lanes = to_dict[_from]
@@ -132,12 +144,16 @@ class _RoadCache:
                             prev_lane = prev_lanes[0]
                         else:
                             continue
-                        found.append((self.of(prev_lane), -prev_lane.length))
+                        lanes.append((prev_lane, -prev_lane.length))
+            found = [(self.of(ln), offset, on_lane_box(ln) or _NO_BOX) for ln, offset in lanes]
             self.search[key] = found
         return found
 
-    def closest_lane_index(self, position: np.ndarray, heading: Any) -> Any:
-        """``RoadNetwork.get_closest_lane_index``: stock's argmin and tie-break, exact distances."""
+    def closest_lane_index(self, position: np.ndarray, heading: Any, hint: Any = None) -> Any:
+        """``RoadNetwork.get_closest_lane_index``: stock's argmin and tie-break, exact distances.
+
+        ``hint``: a lane index to evaluate first (any lane gives the same answer).
+        """
         px, py = float(position[0]), float(position[1])
         h = None if heading is None else float(heading)
         lanes = self.lanes
@@ -154,18 +170,28 @@ class _RoadCache:
             if best_i < 0:  # every distance infinite: stock's argmin says lane 0
                 return RoadNetwork.get_closest_lane_index(self.network, position, heading)
             return lanes[best_i][0]
-        # fast_lanes' proof: a lane's distance is at least the distance to its box
-        bounds = []
-        for _, _, (xmin, ymin, xmax, ymax) in lanes:
-            dx = xmin - px if px < xmin else (px - xmax if px > xmax else 0.0)
-            dy = ymin - py if py < ymin else (py - ymax if py > ymax else 0.0)
-            bounds.append(math.sqrt(dx * dx + dy * dy))
-        first = min(range(len(bounds)), key=bounds.__getitem__)
+        # fast_lanes' proof: a lane's distance is at least the distance to its box. Start
+        # from the lane of ``hint`` (the vehicle's lane before it moved: usually the answer),
+        # then evaluate only lanes whose box bound does not exceed the best distance so far.
+        # The bound is at least max(dx, dy), so a lane with dx or dy above it is skipped
+        # before the square root. A skipped lane has distance > the final best (best only
+        # falls), and every lane that ties with the final best is evaluated: stock's argmin
+        # and its first-index tie-break.
+        first = self.position_of.get(hint, -1) if hint is not None else -1
+        if first < 0:
+            first = 0
         best_i, best_d = first, distance_with_heading(lanes[first][1], px, py, h)
         if best_d != best_d:
             return RoadNetwork.get_closest_lane_index(self.network, position, heading)
-        for i, (_, g, _) in enumerate(lanes):
-            if i == first or bounds[i] > best_d:
+        sqrt = math.sqrt
+        for i, (_, g, (xmin, ymin, xmax, ymax)) in enumerate(lanes):
+            if i == first:
+                continue
+            dx = xmin - px if px < xmin else (px - xmax if px > xmax else 0.0)
+            if dx > best_d:
+                continue
+            dy = ymin - py if py < ymin else (py - ymax if py > ymax else 0.0)
+            if dy > best_d or sqrt(dx * dx + dy * dy) > best_d:
                 continue
             d = distance_with_heading(g, px, py, h)
             if d != d:
@@ -202,7 +228,10 @@ class NativeRoadMixin:
                 continue
             p = v.position
             px, py = float(p[0]), float(p[1])
-            for g, offset in searched:
+            for g, offset, (x0, y0, x1, y1) in searched:
+                # outside fast_lanes' on_lane box: stock's on_lane is False (NaN is not outside)
+                if px < x0 or px > x1 or py < y0 or py > y1:
+                    continue
                 s_v, lat_v = local_coordinates(g, px, py)
                 if not on_lane(g, s_v, lat_v, margin=1):
                     continue
@@ -324,7 +353,7 @@ class NativeRoadMixin:
         v.heading = heading + speed * _sin(beta) / (v.LENGTH / 2) * dt
         v.speed = speed + acceleration * dt
         # on_state_update
-        v.lane_index = self._native.closest_lane_index(pos, v.heading)
+        v.lane_index = self._native.closest_lane_index(pos, v.heading, v.lane_index)
         v.lane = self.network.get_lane(v.lane_index)
 
     # ------------------------------------------------------------------ road

@@ -14,6 +14,9 @@ from drivefx_core.scenarios.registry import DEFAULT_SCENARIO, get_scenario
 #: info keys SB3's Monitor copies into ``info["episode"]`` at the end of an episode.
 MONITOR_INFO_KEYWORDS: tuple[str, ...] = ("termination_reason",)
 
+#: Where ``make_vec_env`` runs several envs (config key ``train.vec_env``).
+VEC_ENVS = ("subproc", "dummy")
+
 
 def make_monitored_env(
     name: str, seed: int | None, monitor_file: str | None, options: dict[str, Any]
@@ -37,12 +40,19 @@ def make_vec_env(
     *,
     monitor_dir: str | os.PathLike | None = None,
     start_method: str | None = None,
+    vec_env: str = "subproc",
     **options: Any,
 ):
     """``n_envs`` copies of scenario ``name`` as an SB3 VecEnv, env ``i`` seeded ``seed + i``.
 
-    ``DummyVecEnv`` for one env, ``SubprocVecEnv`` (``start_method``, SB3's
-    default when None) for more. Each env is wrapped in ``Monitor`` (episode
+    ``DummyVecEnv`` for one env; for more, ``vec_env`` (config key
+    ``train.vec_env``) says where they run: ``"subproc"`` (default) a
+    ``SubprocVecEnv`` with one worker process per env (``start_method``, SB3's
+    default when None), ``"dummy"`` a ``DummyVecEnv`` stepping them one after
+    the other in this process (no pipes, one process; the policy's forward is
+    batched over the envs either way). Both give the same observations, rewards
+    and episodes for the same seeds (tests/test_native_sim.py). Each env is wrapped in
+    ``Monitor`` (episode
     return, length and ``termination_reason`` in ``info["episode"]``; written to
     ``monitor_dir/<i>.monitor.csv`` when ``monitor_dir`` is given). ``options``
     are :func:`make_env` options (``stack_size``, ``config``, ``render_mode``).
@@ -56,6 +66,11 @@ def make_vec_env(
         raise ConfigError(
             f"seed={seed!r} is not valid: make_vec_env seeds env i with seed + i, so it must be "
             f"an integer; pass e.g. seed=0."
+        )
+    if vec_env not in VEC_ENVS:
+        raise ConfigError(
+            f"vec_env={vec_env!r} is not valid: use 'subproc' (one worker process per env) or "
+            f"'dummy' (every env in this process)."
         )
     check_options(options)
     if monitor_dir is not None:
@@ -74,7 +89,31 @@ def make_vec_env(
 
     if n_envs == 1:
         return DummyVecEnv(env_fns)
+    if vec_env == "dummy":
+        return _float64_dummy_vec_env()(env_fns)
     return _bounded_subproc_vec_env()(env_fns, start_method=start_method)
+
+
+@functools.cache
+def _float64_dummy_vec_env() -> type:
+    """SB3's ``DummyVecEnv`` returning float64 rewards, as ``SubprocVecEnv`` does.
+
+    ``DummyVecEnv`` keeps rewards in a float32 buffer, ``SubprocVecEnv`` stacks the
+    envs' Python floats (float64). PPO adds ``gamma * V(terminal obs)`` to the reward
+    of a truncated episode before the rollout buffer casts it to float32, so the two
+    could round differently there. With float64 rewards the in-process envs give
+    SubprocVecEnv's rollouts bit for bit (``train.vec_env`` is cosmetic to the
+    fingerprint). One env keeps SB3's plain ``DummyVecEnv`` (committed results).
+    """
+    import numpy as np
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    class Float64DummyVecEnv(DummyVecEnv):
+        def __init__(self, env_fns: list) -> None:
+            super().__init__(env_fns)
+            self.buf_rews = np.zeros((self.num_envs,), dtype=np.float64)
+
+    return Float64DummyVecEnv
 
 
 #: seconds close() waits for SubprocVecEnv workers before it terminates them
