@@ -11,7 +11,7 @@ import torch
 import torchvision
 
 from drivefx_core import get_registry
-from drivefx_core.testing import check_extractor
+from drivefx_core.testing import check_extractor, contract_checks
 
 NAMES = get_registry().names()
 
@@ -20,7 +20,7 @@ NAMES = get_registry().names()
 @pytest.mark.parametrize("name", NAMES)
 def test_contract(name):
     report = check_extractor(name)
-    assert len(report.passed) == 3
+    assert report.passed == contract_checks()
 
 
 @pytest.mark.slow
@@ -28,7 +28,11 @@ def test_contract(name):
 def test_contract_with_pretrained_weights(name, tmp_path):
     torch.manual_seed(0)
     path = tmp_path / f"{name}.pth"
-    torch.save(getattr(torchvision.models, name)().state_dict(), path)
+    model = getattr(torchvision.models, name)()
+    # statistics of real inputs, as trained weights have (a freshly built network's BatchNorm
+    # statistics, mean 0 / variance 1, make a pretrained MobileNet blind: the signal check says so)
+    torch.optim.swa_utils.update_bn([torch.rand(8, 3, 150, 150) for _ in range(2)], model)
+    torch.save(model.state_dict(), path)
     check_extractor(name, weights=str(path))
 
 
