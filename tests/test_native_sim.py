@@ -259,3 +259,12 @@ def test_train_vec_env_is_a_cosmetic_config_key():
     assert fingerprint_settings(dummy) == fingerprint_settings(subproc)  # same episodes
     with pytest.raises(ConfigError, match="train.vec_env"):
         Config.from_dict({"train": {"vec_env": "threads"}})
+
+
+def test_lane_change_decisions_are_compared(monkeypatch):
+    """The comparisons see MOBIL: native opponents that never change lanes are detected."""
+    monkeypatch.setattr(NativeRoadMixin, "_change_lane_policy", lambda self, v: None)
+    config = {**PROTOCOL, "duration": 60}
+    result = compare_backends(_maker("paper", config), steps=400, seed=4242, actions_seed=1,
+                              scale=0.3, keep_lane=True)
+    assert not result.identical

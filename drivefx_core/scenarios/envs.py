@@ -486,6 +486,11 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
     def _paper_weights(self) -> Mapping[str, float]:
         return {key: float(self.config[key]) for key in PAPER_REWARD}
 
+    def _make_road(self) -> None:
+        super()._make_road()
+        if fast_lanes_enabled(self.config):  # before the vehicles: each new vehicle's lane
+            install_fast_lanes(self.road)  # look-up is then the indexed one (same answers)
+
     def _rewards(self, action: Any) -> dict[str, float]:
         """racetrack's terms, with |steering| of the clipped action."""
         terms = self._paper_terms(action)

@@ -60,12 +60,39 @@ _UNBOUNDED = None  # box of a lane type without a proven bound: always evaluated
 MIN_INDEXED_LANES = 6
 
 
+#: lane_box results by exactly the lane parameters it reads (every reset rebuilds
+#: the same lanes as new objects); bounded
+_BOX_MEMO: dict[tuple, tuple[float, float, float, float] | None] = {}
+_BOX_MEMO_SIZE = 4096
+
+
 def lane_box(lane: Any) -> tuple[float, float, float, float] | None:
     """``(xmin, ymin, xmax, ymax)`` of the centre line of ``lane``, or None (no bound).
 
     Only for the exact types whose stock distance is proven to dominate the
     Euclidean distance to their centre line (``StraightLane``, ``CircularLane``).
+    Memoised by the parameters it reads (so the same floats give the same box).
     """
+    kind = type(lane)
+    if kind is StraightLane:
+        key = (0, *(float(x) for x in lane.start), *(float(x) for x in lane.end))
+    elif kind is CircularLane:
+        key = (1, float(lane.start_phase), float(lane.end_phase), float(lane.length),
+               *(float(x) for x in lane.center), float(lane.radius))
+    else:
+        return _UNBOUNDED
+    if len(key) != (5 if kind is StraightLane else 7):  # not 2-D: no memo
+        return _lane_box(lane)
+    found = _BOX_MEMO.get(key, False)
+    if found is False:
+        found = _lane_box(lane)
+        if len(_BOX_MEMO) >= _BOX_MEMO_SIZE:
+            _BOX_MEMO.clear()
+        _BOX_MEMO[key] = found
+    return found
+
+
+def _lane_box(lane: Any) -> tuple[float, float, float, float] | None:
     kind = type(lane)
     if kind is StraightLane:
         xs = (float(lane.start[0]), float(lane.end[0]))

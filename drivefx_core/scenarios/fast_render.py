@@ -576,6 +576,14 @@ def integer_grey_weights(weights: Any) -> tuple[int, int, int] | None:
     return int(k[0]), int(k[1]), int(k[2])
 
 
+def _weights_key(weights: Any) -> Any:
+    """A value that changes whenever ``weights``' contents do (a list or array edited in place)."""
+    try:
+        return tuple(np.asarray(weights, dtype=np.float64).ravel().tolist())
+    except (TypeError, ValueError):
+        return None
+
+
 def surface_to_grey(surface: pygame.Surface, k: tuple[int, int, int]) -> np.ndarray | None:
     """(W, H) uint8 grey of ``surface`` with weights ``k / 256``, or None if it cannot be read.
 
@@ -606,8 +614,17 @@ def surface_to_grey(surface: pygame.Surface, k: tuple[int, int, int]) -> np.ndar
 class FastGrayscaleObservation(GrayscaleObservation):
     """``GrayscaleObservation`` with an exact integer grey conversion where possible."""
 
+    #: ``(weights, k)`` of the last conversion: the weights object rarely changes
+    _grey_k: tuple[Any, Any, Any] | None = None
+
     def _render_to_grayscale(self) -> np.ndarray:
-        k = integer_grey_weights(self.weights)
+        weights = self.weights
+        cached = self._grey_k
+        if cached is not None and cached[0] is weights and cached[2] == _weights_key(weights):
+            k = cached[1]
+        else:
+            k = integer_grey_weights(weights)
+            self._grey_k = (weights, k, _weights_key(weights))
         if k is None:
             return super()._render_to_grayscale()
         self.viewer.observer_vehicle = self.observer_vehicle

@@ -43,6 +43,7 @@ from drivefx_core.errors import ConfigError
 from drivefx_core.scenarios.fast_lanes import (
     MIN_INDEXED_LANES,
     IndexedRoad,
+    IndexedRoadNetwork,
     lane_box,
     on_lane_box,
 )
@@ -98,14 +99,19 @@ class _RoadCache:
         self.network = network
         self.geometry: dict[int, LaneGeometry] = {}
         self.lanes: list[tuple[tuple, LaneGeometry, tuple | None]] = []
-        for _from, to_dict in network.graph.items():
-            for _to, lanes in to_dict.items():
-                for _id, lane in enumerate(lanes):
-                    g = geometry_of(lane)
-                    if g is None:
-                        raise ValueError("lane type without native geometry")
-                    self.geometry[id(lane)] = g
-                    self.lanes.append(((_from, _to, _id), g, lane_box(lane)))
+        if isinstance(network, IndexedRoadNetwork):  # its lanes and boxes, in graph order
+            indexed = network._index()
+        else:
+            indexed = [((_from, _to, _id), lane, lane_box(lane))
+                       for _from, to_dict in network.graph.items()
+                       for _to, lanes in to_dict.items()
+                       for _id, lane in enumerate(lanes)]
+        for index, lane, box in indexed:
+            g = geometry_of(lane)
+            if g is None:
+                raise ValueError("lane type without native geometry")
+            self.geometry[id(lane)] = g
+            self.lanes.append((index, g, box))
         self.pruned = len(self.lanes) >= MIN_INDEXED_LANES and all(
             box is not None for _, _, box in self.lanes
         )
@@ -297,6 +303,57 @@ class NativeRoadMixin:
         steering_angle = float(_arctan(2 * _tan(slip_angle)))
         return float(_clip(steering_angle, -v.MAX_STEERING_ANGLE, v.MAX_STEERING_ANGLE))
 
+    def _change_lane_policy(self, v: Any) -> None:
+        """``IDMVehicle.change_lane_policy()``: stock's steps, MOBIL's IDM terms native."""
+        if v.lane_index != v.target_lane_index:  # a change under way: stock code (rare)
+            v.change_lane_policy()
+            return
+        if not v.LANE_CHANGE_DELAY < v.timer:  # utils.do_every
+            return
+        v.timer = 0
+        network = self.network
+        for lane_index in network.side_lanes(v.lane_index):
+            if not network.get_lane(lane_index).is_reachable_from(v.position):
+                continue
+            if abs(v.speed) < 1:  # np.abs of a float
+                continue
+            if self._mobil(v, lane_index):
+                v.target_lane_index = lane_index
+
+    def _mobil(self, v: Any, lane_index: Any) -> bool:
+        """``IDMVehicle.mobil(lane_index)`` with :meth:`_acceleration` for ``v.acceleration``."""
+        accel = self._acceleration
+        new_preceding, new_following = self.neighbour_vehicles(v, lane_index)
+        new_following_a = accel(v, new_following, new_preceding)
+        new_following_pred_a = accel(v, new_following, v)
+        if new_following_pred_a < -v.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+            return False
+        old_preceding, old_following = self.neighbour_vehicles(v)
+        self_pred_a = accel(v, v, new_preceding)
+        if v.route and v.route[0][2] is not None:
+            if np.sign(lane_index[2] - v.target_lane_index[2]) != np.sign(
+                v.route[0][2] - v.target_lane_index[2]
+            ) or self_pred_a < -v.LANE_CHANGE_MAX_BRAKING_IMPOSED:
+                return False
+        else:
+            self_a = accel(v, v, old_preceding)
+            old_following_a = accel(v, old_following, v)
+            old_following_pred_a = accel(v, old_following, old_preceding)
+            jerk = (
+                self_pred_a
+                - self_a
+                + v.POLITENESS
+                * (
+                    new_following_pred_a
+                    - new_following_a
+                    + old_following_pred_a
+                    - old_following_a
+                )
+            )
+            if jerk < v.LANE_CHANGE_MIN_ACC_GAIN:
+                return False
+        return True
+
     def _idm_act(self, v: Any) -> None:
         """``IDMVehicle.act()``."""
         if v.crashed:
@@ -311,7 +368,7 @@ class NativeRoadMixin:
                 np_random=self.np_random,
             )
         if v.enable_lane_change:
-            v.change_lane_policy()  # stock MOBIL; its neighbour searches are native
+            self._change_lane_policy(v)
         action = {}
         steering = self._steering_control(v, v.target_lane_index)
         action["steering"] = _clip(steering, -v.MAX_STEERING_ANGLE, v.MAX_STEERING_ANGLE)
