@@ -2,10 +2,11 @@
 
 What is copied: the study's ``study.json``, ``baselines.json``, its
 ``report/`` folder, its ``robustness/`` folder (``drivefx robustness``: the matrix and every
-cell's evaluation, so the matrix can be recomputed and its report section rebuilt), and per trial the files that hold its settings and results
-(:data:`TRIAL_FILES`). Never models, checkpoints or TensorBoard events. The copy is a
-study folder: ``drivefx report DEST`` rebuilds the report from it alone (without models,
-so without episode GIFs and attention maps).
+cell's evaluation, so the matrix can be recomputed and its report section rebuilt), its
+``media/`` folder (the recorded episode GIFs and attention maps, when there are any), and per
+trial the files that hold its settings and results (:data:`TRIAL_FILES`). Never models,
+checkpoints or TensorBoard events. The copy is a study folder: ``drivefx report DEST``
+rebuilds the report from it alone.
 
 What is written: ``export.json`` (where and when the copy was taken; it marks the folder as
 results only, so ``drivefx compare`` refuses to resume into it), and ``summary.csv``/``.md``
@@ -32,6 +33,8 @@ TRIAL_FILES = SMALL_FILES
 REPORT_DIR = "report"
 ROBUSTNESS_DIR = "robustness"  # drivefx_core.robustness.matrix.ROBUSTNESS_DIR (not imported: a lower layer)
 ROBUSTNESS_SUFFIXES = (".json", ".csv", ".png")
+MEDIA_DIR = "media"  # drivefx_core.report.media.MEDIA_DIR: the replayed episodes the report shows
+MEDIA_SUFFIXES = (".json", ".gif", ".png")
 
 
 def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: bool = True) -> list[Path]:
@@ -90,10 +93,11 @@ def export_study(study: str | os.PathLike, dest: str | os.PathLike, *, report: b
         for p in sorted((src / REPORT_DIR).iterdir()):
             if p.is_file():
                 copy(Path(REPORT_DIR) / p.name)
-    if (src / ROBUSTNESS_DIR).is_dir():
-        for p in sorted((src / ROBUSTNESS_DIR).rglob("*")):
-            if p.is_file() and p.suffix in ROBUSTNESS_SUFFIXES:
-                copy(p.relative_to(src))
+    for folder, suffixes in ((ROBUSTNESS_DIR, ROBUSTNESS_SUFFIXES), (MEDIA_DIR, MEDIA_SUFFIXES)):
+        if (src / folder).is_dir():
+            for p in sorted((src / folder).rglob("*")):
+                if p.is_file() and p.suffix in suffixes:
+                    copy(p.relative_to(src))
     return written
 
 

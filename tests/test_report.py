@@ -40,7 +40,9 @@ def study(tmp_path_factory):
 @pytest.fixture(scope="module")
 def report(study):
     from drivefx_core.report import build_report
+    from drivefx_core.report.media import record_media
 
+    record_media(study)  # what compare does before its report: the report itself replays nothing
     rep = build_report(study)
     return rep, json.loads((study / "report" / "report.json").read_text())
 
@@ -296,6 +298,9 @@ def test_failed_and_missing_trials_are_named_and_left_out(study, tmp_path):
     status.update(state="failed", error="RuntimeError: boom in the trial")
     status_path.write_text(json.dumps(status))
 
+    from drivefx_core.report.media import record_media
+
+    record_media(s)
     rep = build_report(s, reps=200)
     rec = json.loads((s / "report" / "report.json").read_text())
     missing = {(m["label"], m["seed"]): m for m in rec["missing"]}

@@ -11,17 +11,21 @@ from drivefx_core.errors import ConfigError
 @click.command("report")
 @click.argument("study")
 @click.option("--out", metavar="DIR", help="Report folder (default STUDY/report).")
+@click.option("--media", "record", is_flag=True, default=False,
+              help="First replay one evaluation episode per extractor (loads its model.zip) and record "
+                   "the GIFs and attention maps in STUDY/media/ (compare does this itself).")
 @click.option("--no-media", is_flag=True, default=False,
-              help="Skip the attention maps and episode animations (no model is replayed).")
+              help="Leave the attention maps and episode animations out.")
 @click.option("--reps", metavar="N", help="Bootstrap resamples per confidence interval (default 2000).")
-def report_command(study, out, no_media, reps):
+def report_command(study, out, record, no_media, reps):
     """Write the report of the study folder STUDY (the --out of a drivefx compare).
 
     Learning curves (paper Fig. 6/7), survival time per seed (Fig. 8), mean / median /
     IQM with stratified-bootstrap 95% CIs, probability of improvement, parameters,
     FLOPs and latency, spatial-attention maps and one evaluation episode per extractor
     as a GIF, in STUDY/report/index.html (self-contained), report.md and report.json.
-    Failed or missing trials are listed, not fatal.
+    It reads the study's files only (no episode is played, no network built): the same
+    files give the same report. Failed or missing trials and missing data are listed, not fatal.
     """
     from drivefx_core.report import build_report
     from drivefx_core.report.stats import DEFAULT_REPS
@@ -30,6 +34,12 @@ def report_command(study, out, no_media, reps):
         raise ConfigError("--out is empty; pass a folder for the report, or leave --out out for "
                           "STUDY/report.")
     n = positive_int(reps, "--reps") or DEFAULT_REPS
+    if record and no_media:
+        raise ConfigError("--media records the media and --no-media leaves them out; pass one of them.")
+    if record:
+        from drivefx_core.report.media import record_media
+
+        record_media(study, log=lambda msg: click.echo(f"  {msg}", err=True))
     rep = build_report(study, out, media=not no_media, reps=n,
                        log=lambda msg: click.echo(f"  {msg}", err=True))
     for w in rep.warnings:

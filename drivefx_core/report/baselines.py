@@ -3,7 +3,8 @@
 Baselines (:mod:`drivefx_core.baselines`) get the arms' statistics (mean, median, IQM
 with stratified-bootstrap 95% CIs over per-seed scores, :func:`stats.aggregate`):
 ``untrained <arm>`` from each trial's ``evaluation_untrained.json``, ``random steering``
-and ``lane keeper`` from the study's ``baselines.json``. Nothing here needs a model.
+and ``lane keeper`` from the study's ``baselines.json`` (written by ``drivefx compare``). Nothing
+here plays an episode or needs a model: a study without ``baselines.json`` is said to lack it.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from drivefx_core.baselines import (
     LABELS,
     SCRIPTED,
     UNTRAINED_FILE,
-    ensure_baselines,
     episode_mean,
     paired_improvement,
     read_baselines,
@@ -24,6 +24,18 @@ from drivefx_core.baselines import (
 from drivefx_core.provenance import read_json
 from drivefx_core.report.data import StudyData
 from drivefx_core.report.stats import METRICS, aggregate, per_seed_scores
+
+
+def baselines_command(study: StudyData) -> str:
+    """The command that records the scripted baselines: the study's own compare, rerun (it skips
+    the finished trials and plays the baselines at its end)."""
+    import shlex
+
+    cmds = [c for c in study.record.get("commands", []) if isinstance(c, dict) and c.get("argv")]
+    argv = [str(a) for a in cmds[-1]["argv"]] if cmds else []
+    if len(argv) > 1 and argv[1] == "compare":
+        return f"rerunning the study's compare (`drivefx {shlex.join(argv[1:])}`)"
+    return f"rerunning its `drivefx compare ... --out {shlex.quote(str(study.path))}`"
 
 
 def untrained_scores(study: StudyData) -> dict[str, dict[str, dict[int, float]]]:
@@ -44,11 +56,9 @@ def baseline_section(study: StudyData, reps: int, seed: int = 0,
                      log: Callable[[str], None] | None = None) -> tuple[dict[str, Any], list[str]]:
     """``report.json``'s ``baselines`` dict (rows, improvement over untrained) and warnings."""
     warnings: list[str] = []
-    if not (study.path / BASELINES_FILE).is_file():
-        try:  # an older study: compute them once (no model needed), cached for next time
-            ensure_baselines(study.path, log)
-        except Exception as exc:
-            warnings.append(f"No random or lane-keeper baseline: {type(exc).__name__}: {exc}")
+    if not (study.path / BASELINES_FILE).is_file():  # recorded by compare, never computed here
+        warnings.append(f"No random or lane-keeper baseline: not recorded (no {BASELINES_FILE}); "
+                        f"{baselines_command(study)} plays them and records them.")
     rows: list[dict[str, Any]] = []  # label, kind, source, metric -> ArmStats dict
     untrained = untrained_scores(study)
     for arm in study.arms:

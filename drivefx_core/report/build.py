@@ -13,7 +13,6 @@ Files written (``docs/reports.md``)::
 
 from __future__ import annotations
 
-import math
 import os
 import statistics
 from collections.abc import Callable
@@ -23,9 +22,9 @@ from typing import Any
 
 from drivefx_core.errors import first_line
 from drivefx_core.numbers import check_positive_int
-from drivefx_core.provenance import atomic_write_json, now_iso
+from drivefx_core.provenance import atomic_write_json
 from drivefx_core.report.baselines import baseline_section
-from drivefx_core.report.data import ArmData, StudyData, TrialData, load_study
+from drivefx_core.report.data import StudyData, TrialData, load_study
 from drivefx_core.report.power import method as power_method
 from drivefx_core.report.power import seed_power
 from drivefx_core.report.stats import DEFAULT_REPS, METRICS, MetricStats, metric_stats
@@ -103,79 +102,6 @@ def _warnings(study: StudyData, stats: dict[str, MetricStats]) -> list[str]:
     return out
 
 
-def _first_model_trial(arm: ArmData) -> TrialData | None:
-    for t in arm.done:
-        if t.model_path is not None:
-            return t
-    return None
-
-
-def _media(study: StudyData, out: Path, log: Callable[[str], None]) -> tuple[dict[str, Any], list[str], list[Path], dict[str, Any]]:
-    """Per arm: one evaluation episode as a GIF and, with SAM, an attention figure."""
-    from drivefx_core.report.animation import load_model, play_episode, write_gif
-    from drivefx_core.report.attention import attention_figure, pick_frames
-    from drivefx_core.report.figures import save
-
-    media: dict[str, Any] = {}
-    warnings: list[str] = []
-    files: list[Path] = []
-    figures: dict[str, Any] = {}
-    for arm in study.arms:
-        t = _first_model_trial(arm)
-        if t is None:
-            media[arm.label] = {"error": "no finished trial with a model.zip"}
-            warnings.append(f"No animation or attention map for {arm.label}: no finished trial has a model.zip.")
-            continue
-        try:
-            log(f"replaying an evaluation episode of {arm.label} (seed {t.seed})")
-            cfg = (t.config or {}).get("config") or study.config
-            ev = t.evaluation or {}
-            ep_seed = int(ev.get("seeds", [cfg.get("eval", {}).get("first_seed", 1_000_000)])[0])
-            deterministic = bool(ev.get("deterministic", cfg.get("eval", {}).get("deterministic", True)))
-            model = load_model(t.model_path)
-            ep = play_episode(model, cfg, ep_seed, deterministic)
-            rec: dict[str, Any] = {
-                "trial": t.rel_folder, "model_seed": t.seed, "episode_seed": ep_seed,
-                "deterministic": deterministic, "steps": ep.steps, "return": ep.episode_return,
-                "survival_s": ep.survival_s, "termination_reason": ep.termination_reason,
-                "sam_layers": ep.sam_names,
-            }
-            recorded = next((e for e in t.episodes if int(e.get("seed", -1)) == ep_seed), None)
-            if recorded is not None:
-                rec["evaluation_steps"] = int(recorded["steps"])
-                rec["evaluation_return"] = float(recorded["episode_return"])
-                rec["matches_evaluation"] = (int(recorded["steps"]) == ep.steps and math.isclose(
-                    float(recorded["episode_return"]), ep.episode_return, rel_tol=1e-6, abs_tol=1e-6))
-                if not rec["matches_evaluation"]:
-                    warnings.append(
-                        f"The replayed episode of {arm.label} (seed {t.seed}, race {ep_seed}) ran "
-                        f"{ep.steps} steps, return {ep.episode_return:.3f}; evaluation.json recorded "
-                        f"{recorded['steps']} steps, return {float(recorded['episode_return']):.3f}."
-                    )
-            gif = out / f"episode_{arm.folder}.gif"
-            rec["gif"] = write_gif(ep, gif, arm.label)
-            files.append(gif)
-            if ep.sam_names and ep.frames:
-                idx = pick_frames(len(ep.frames), 3)
-                fig, meta = attention_figure(
-                    arm.label, [ep.frames[i] for i in idx], [ep.attention[i] for i in idx], ep.sam_names,
-                    [ep.times_s()[i] for i in idx],
-                    subtitle=f" (trial seed {t.seed}, evaluation race {ep_seed})",
-                )
-                png = out / f"attention_{arm.folder}.png"
-                save(fig, png)
-                meta["file"] = png.name
-                figures[f"attention:{arm.label}"] = meta
-                rec["attention"] = png.name
-                files.append(png)
-            media[arm.label] = rec
-        except Exception as exc:
-            first = first_line(exc)
-            media[arm.label] = {"error": f"{type(exc).__name__}: {first}", "trial": t.rel_folder}
-            warnings.append(f"No animation or attention map for {arm.label}: {type(exc).__name__}: {first}")
-    return media, warnings, files, figures
-
-
 def default_report_dir(study: str | os.PathLike) -> Path:
     return Path(study).expanduser() / REPORT_DIR
 
@@ -192,17 +118,25 @@ def build_report(
 ) -> Report:
     """Write the report of the study folder ``study`` into ``out`` (default ``STUDY/report``).
 
-    :param media: replay one evaluation episode per arm for the GIFs and attention maps
-        (loads each arm's first finished ``model.zip``).
+    The report only reads the study's files: it runs no environment step and builds no
+    network, so the same files give the same report.md and report.json, byte for byte.
+    What it needs is recorded when the work is done (costs at planning in study.json,
+    scripted baselines by compare in baselines.json, media by :func:`record_media`);
+    what is missing is shown as missing, with the command that records it.
+
+    :param media: show the recorded GIFs and attention maps (``STUDY/media/``; ``False``:
+        left out, as ``--no-media``).
     :param reps: bootstrap resamples for every confidence interval.
-    :param latency_reps: timed batch-1 forwards per extractor (median reported).
+    :param latency_reps: ignored (kept for callers of older versions): latency is measured
+        once at planning, not when a report is built.
     :param seed: seed of the bootstrap resampling.
     Raises ``ConfigError`` when ``study`` is not a study folder; a failed or missing
     trial is reported, never raised.
     """
-    from drivefx_core.report.cost import DEFAULT_LATENCY_REPS, arm_costs
+    from drivefx_core.report.cost import arm_costs
     from drivefx_core.report.document import write_documents
     from drivefx_core.report.figures import learning_curves_figure, save, scores_figure
+    from drivefx_core.report.media import copy_media, media_command, read_media
     say = log or (lambda _msg: None)
     check_positive_int(reps, "reps")
     data = load_study(study)
@@ -222,10 +156,12 @@ def build_report(
              for m in METRICS}
 
     say("cost of each extractor")
-    costs = arm_costs(data, DEFAULT_LATENCY_REPS if latency_reps is None else latency_reps)
+    costs = arm_costs(data)
     for label, c in costs.items():
         if "error" in c:
             warnings.append(f"No cost for {label}: {c['error']}")
+        elif "missing" in c:
+            warnings.append(f"No cost for {label}: {c['missing']}; `{c['command']}` measures it on this machine.")
 
     say("figures")
     figures: dict[str, Any] = {}
@@ -248,12 +184,22 @@ def build_report(
     for arm in diagnostics["arms"]:
         arm.pop("curves")  # in the figure; report.json keeps the per-arm numbers
 
-    media_rec: dict[str, Any] = {}
+    media_rec: dict[str, Any] | str = "skipped (--no-media)"
     if media:
-        media_rec, media_warn, media_files, media_figs = _media(data, out_p, say)
-        warnings += media_warn
-        files += media_files
-        figures.update(media_figs)
+        recorded = read_media(data)
+        if recorded is None and not any(t.model_path is not None for t in data.trials if t.done):
+            media_rec = ("not recorded, and no finished trial has a model.zip to replay (an export keeps "
+                         "none: record them in the source study)")
+            warnings.append(f"No animation or attention map: {media_rec}.")
+        elif recorded is None:
+            media_rec = (f"not recorded (no {data.path.name}/media/media.json); `{media_command(data.path)}` "
+                         "replays one evaluation episode per extractor")
+            warnings.append(f"No animation or attention map: {media_rec}.")
+        else:
+            media_rec = recorded["arms"]
+            warnings += [w for w in recorded.get("warnings", []) if isinstance(w, str)]
+            files += copy_media(data, recorded, out_p)
+            figures.update(recorded.get("figures") or {})
 
     from drivefx_core.report.robustness import robustness_record
 
@@ -263,7 +209,6 @@ def build_report(
     ev = data.eval_settings
     record: dict[str, Any] = {
         "format": REPORT_FORMAT,
-        "created": now_iso(),
         "study": str(data.path),
         "scenario": data.scenario,
         "steps": data.steps,
@@ -294,7 +239,7 @@ def build_report(
         "cost": costs,
         "diagnostics": diagnostics,
         "figures": figures,
-        "media": media_rec if media else "skipped (--no-media)",
+        "media": media_rec,
         "warnings": warnings,
         **({"robustness": robustness} if robustness else {}),
         "notices": list(data.record.get("notices", [])),
@@ -322,6 +267,10 @@ def report_after_compare(study: str | os.PathLike, echo: Callable[[str], None] |
 
     say = echo or (lambda msg: click.echo(msg, err=True))
     try:
+        from drivefx_core.report.media import media_outdated, record_media
+
+        if media_outdated(load_study(study)):  # the compare's work: one replayed episode per arm
+            record_media(study)
         rep = build_report(study)
     except KeyboardInterrupt:
         raise

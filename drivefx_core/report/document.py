@@ -49,7 +49,7 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
                    f"{ev.get('episodes')} episodes per trial on fixed seeds "
                    f"{_seed_range(ev.get('seeds', []))}, "
                    f"{'deterministic' if ev.get('deterministic', True) else 'stochastic'} actions. "
-                   f"Study folder `{rec['study']}`; report written {rec['created']}."))
+                   f"Study folder `{rec['study']}`."))
     if rec["warnings"]:
         b.append(("warn", rec["warnings"]))
     else:
@@ -93,14 +93,19 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
     b.append(("h2", "Cost beside score"))
     b.append(("p", "Parameters and FLOPs of one forward pass on one observation (torch's flop counter, "
                    "a multiply-add = 2 FLOPs) of the whole extractor; latency = median wall time of a "
-                   "batch-1 forward (fp32, eval mode, no grad) on this machine's CPU when the report "
-                   "was written: compare the rows, not across machines."))
+                   "batch-1 forward (fp32, eval mode, no grad) on the CPU of the machine that planned "
+                   "the study, measured then and recorded in study.json: compare the rows, not across "
+                   "machines."))
     rows = []
+    not_recorded = []
     for a in arms:
         c = rec["cost"].get(a["label"], {})
         ret = rec["metrics"]["return"]["arms"].get(a["label"], {}).get("iqm")
         surv = rec["metrics"]["survival_s"]["arms"].get(a["label"], {}).get("iqm")
-        if "error" in c:
+        if "missing" in c:
+            rows.append([a["label"], "not recorded", "not recorded", "not recorded", _est(ret, 2), _est(surv, 2)])
+            not_recorded.append(f"{a['label']}: `{c['command']}`")
+        elif "error" in c:
             rows.append([a["label"], "n/a", "n/a", "n/a", _est(ret, 2), _est(surv, 2)])
         else:
             rows.append([a["label"], human(c["params"]), human(c["flops"]),
@@ -108,6 +113,10 @@ def blocks(rec: dict[str, Any]) -> list[Block]:
                          _est(ret, 2), _est(surv, 2)])
     b.append(("table", ["extractor", "parameters", "FLOPs / obs", "latency ms (batch 1)",
                         "IQM return", "IQM survival s"], rows))
+    if not_recorded:
+        b.append(("p", "Not recorded: this study was planned before drivefx recorded costs; these "
+                       "commands measure them on this machine (its observation size may differ):"))
+        b.append(("list", not_recorded))
 
     # -- figures
     figs = rec["figures"]

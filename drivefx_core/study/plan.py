@@ -27,8 +27,9 @@ from drivefx_core.provenance import (
 from drivefx_core.registry import get_registry
 from drivefx_core.scenarios import get_scenario
 from drivefx_core.speed import resolve_auto_options
+from drivefx_core.study.cost import arm_cost
 from drivefx_core.study.folders import check_out_arg, check_out_dir, check_out_early, default_study_dir
-from drivefx_core.study.record import Arm, StudyPlan, recorded_speed_decisions
+from drivefx_core.study.record import Arm, StudyPlan, recorded_costs, recorded_speed_decisions
 from drivefx_core.study.resume import check_existing_study
 from drivefx_core.study.settings import ConfigSource, build_config, study_settings
 from drivefx_core.study.validate import (
@@ -111,6 +112,7 @@ def plan_study(
     out_p = Path(out).expanduser()
     check_out_early(out_p)  # before any extractor is built (O02: was 14 s for a wrong --out)
     recorded = recorded_speed_decisions(out_p)
+    costs = recorded_costs(out_p)
     arms: list[Arm] = []
     pre_args: dict[str, bool | None] = {}
     arm_kwargs: dict[str, dict[str, Any]] = {}
@@ -128,7 +130,8 @@ def plan_study(
         label = arm_label(name, pre)
         kwargs, decision = _concrete_speed(name, label, kwargs, cfg, obs_space, recorded.get(label), out_p)
         signal = check_arm_signal(name, label, kwargs, cfg, allow_blind)
-        arms.append(Arm(label, name, pre, arm_folder(name, pre), decision, signal))
+        cost = costs.get(label) or arm_cost(name, obs_space, kwargs, cfg.train.torch_threads)
+        arms.append(Arm(label, name, pre, arm_folder(name, pre), decision, signal, cost))
         pre_args[name] = pre_arg
         arm_kwargs[name] = kwargs
     seed_list = [check_trial_seed(cfg.study.first_seed + i) for i in range(cfg.study.seeds)]

@@ -34,6 +34,9 @@ class Arm:
     speed_decision: dict[str, Any] | None = None
     #: the signal check at planning (:mod:`drivefx_core.signalcheck`; None: not measured)
     signal: dict[str, Any] | None = None
+    #: parameters, FLOPs and batch-1 latency measured at planning (:mod:`drivefx_core.study.cost`;
+    #: None: not measured, as in studies planned before drivefx recorded it)
+    cost: dict[str, Any] | None = None
 
 
 @dataclass
@@ -63,6 +66,16 @@ def recorded_speed_decisions(out: Path) -> dict[str, dict[str, Any]]:
             if isinstance(a, dict) and a.get("speed_decision") and "label" in a}
 
 
+def recorded_costs(out: Path) -> dict[str, dict[str, Any]]:
+    """The per-arm costs an existing study.json holds (label -> cost), measured when it was planned."""
+    old = read_json(out / STUDY_FILE) if out.is_dir() else None
+    if study_record_problem(old):
+        return {}
+    return {a["label"]: a["cost"] for a in old.get("arms", [])
+            if isinstance(a, dict) and isinstance(a.get("cost"), dict) and "error" not in a["cost"]
+            and "label" in a}
+
+
 def write_study_record(plan: StudyPlan) -> dict[str, Any]:
     """Create or extend ``study.json`` (arms, seeds and trials are the union over runs)."""
     path = plan.out / STUDY_FILE
@@ -77,6 +90,9 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
         rec = arms.setdefault(a.label, asdict(a))
         if a.speed_decision and not rec.get("speed_decision"):
             rec["speed_decision"] = a.speed_decision
+        had = rec.get("cost")
+        if a.cost is not None and (not isinstance(had, dict) or "error" in had):
+            rec["cost"] = a.cost  # measured once: a rerun keeps the first measurement
         if a.signal is not None:  # the latest planning's measurement
             rec["signal"] = a.signal
     trials = {(t["label"], t["seed"]): t for t in old.get("trials", [])}
