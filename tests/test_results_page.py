@@ -14,8 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from drivefx_core.report import build_report
-from drivefx_core.report.results_page import (
+from benchmarks.results_page import (
     BLOCKS,
     _ci,
     _separable,
@@ -23,11 +22,13 @@ from drivefx_core.report.results_page import (
     stale_blocks,
     update_page,
 )
+from drivefx_core.report import build_report
 from tests.tiny_studies import EXTRACTORS, REPS
 
 REPO = Path(__file__).resolve().parents[1]
 PAGE = REPO / "docs" / "results.md"
 COMMITTED = REPO / "results" / "paper-cpu"
+SCRIPT = REPO / "benchmarks" / "results_page.py"  # repository tooling, beside the benchmarks
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +57,7 @@ def test_every_block_is_computed_from_the_study_files(reported):
 
 
 def test_robustness_reading_separates_by_interval_and_flags_arms_that_learned_little():
-    from drivefx_core.report.results_page import _robustness_reading
+    from benchmarks.results_page import _robustness_reading
 
     drops = {"a": {"value": 0.5, "ci95": [0.2, 0.9]}, "b": {"value": 1.0, "ci95": [0.8, 1.5]},
              "c": {"value": 3.0, "ci95": [2.0, 4.0]}}
@@ -94,7 +95,7 @@ def test_update_then_check_and_a_hand_edit_is_caught(reported, tmp_path):
     edited = text[:start] + text[start:].replace("| 1 |", "| 7 |", 1)
     page.write_text(edited)
     assert stale_blocks(page, reported) == ["ranking"]
-    cmd = [sys.executable, "-m", "drivefx_core.report.results_page", str(reported), str(page), "--check"]
+    cmd = [sys.executable, str(SCRIPT), str(reported), str(page), "--check"]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 1 and "ranking" in proc.stderr and "Traceback" not in proc.stderr
     assert subprocess.run(cmd[:-1], capture_output=True, text=True).returncode == 0
@@ -102,7 +103,7 @@ def test_update_then_check_and_a_hand_edit_is_caught(reported, tmp_path):
 
 
 def test_a_folder_without_a_report_is_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "drivefx_core.report.results_page", str(tmp_path),
+    proc = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path),
                            str(PAGE), "--check"], capture_output=True, text=True)
     assert proc.returncode == 2 and "drivefx report" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1
@@ -111,7 +112,7 @@ def test_a_folder_without_a_report_is_one_line(tmp_path):
 def test_the_committed_page_equals_the_committed_study():
     assert (COMMITTED / "study.json").is_file(), "results/paper-cpu is the committed results study"
     assert stale_blocks(PAGE, COMMITTED) == [], (
-        "docs/results.md is out of date: python -m drivefx_core.report.results_page results/paper-cpu docs/results.md")
+        "docs/results.md is out of date: python benchmarks/results_page.py results/paper-cpu docs/results.md")
 
 
 def test_the_committed_report_rebuilds_from_the_committed_files(tmp_path):

@@ -12,12 +12,13 @@ The page is prose written by hand around generated blocks::
 :func:`update_page` rewrites the blocks of a page in place; :func:`stale_blocks` names the
 blocks that no longer match, which is what the test that keeps docs/results.md honest
 checks. The hand-written prose carries no numbers, so nothing on the page can drift from
-the files.
+the files. Repository tooling, not part of the package: it lives beside the benchmarks whose
+results it also reads (``benchmarks/results/bench_ratios.json``).
 
 Run it after ``drivefx report`` (and ``drivefx robustness``) of the committed study::
 
-    python -m drivefx_core.report.results_page results/paper-cpu docs/results.md
-    python -m drivefx_core.report.results_page results/paper-cpu docs/results.md --check
+    python benchmarks/results_page.py results/paper-cpu docs/results.md
+    python benchmarks/results_page.py results/paper-cpu docs/results.md --check
 """
 
 from __future__ import annotations
@@ -462,7 +463,7 @@ def block_cost(files: StudyFiles) -> str:
     return _table(["arm", "trials", "train min per trial (mean)", "train h, all seeds"], rows)
 
 
-BENCH_RATIOS = Path(__file__).resolve().parents[2] / "benchmarks" / "results" / "bench_ratios.json"
+BENCH_RATIOS = Path(__file__).resolve().parent / "results" / "bench_ratios.json"
 PAPER_STEPS = 5_000_000
 
 
@@ -534,7 +535,7 @@ def update_page(page: str | Path, study: str | Path) -> list[str]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m drivefx_core.report.results_page", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python benchmarks/results_page.py", description=__doc__.split("\n")[0])
     ap.add_argument("study", help="the committed study folder, e.g. results/paper-cpu")
     ap.add_argument("page", help="the page with generated blocks, e.g. docs/results.md")
     ap.add_argument("--check", action="store_true", help="change nothing; exit 1 when a block is out of date")
