@@ -45,6 +45,38 @@ EVAL_SEED_FLOOR = 1_000_000
 
 
 # -- sections ----------------------------------------------------------------
+#
+# Each key is written once: its dataclass field gives the name, the default and the type
+# (from which the value's converter is derived, :data:`_CONVERTERS`), and its metadata the
+# range check (:func:`_key`; :func:`_check_ranges` runs them), as options.py derives the
+# extractor options from one table. Only the checks that read several keys are written out.
+
+
+def _key(default: Any = dataclasses.MISSING, *, factory: Any = None, check: Any = None, rule: str = "",
+         label: str | None = None, kind: str | None = None) -> Any:
+    """A config field: ``check(value)`` must hold (``rule`` says what it means, ``label`` names
+    the key in the message when it differs from ``section.key``; ``None`` is never checked);
+    ``kind`` names its converter when the annotation does not (``"device"``)."""
+    meta: dict[str, Any] = {}
+    if check is not None:
+        meta["check"] = (check, rule, label)
+    if kind is not None:
+        meta["kind"] = kind
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _positive(rule: str = ">= 1", label: str | None = None) -> dict[str, Any]:
+    return {"check": lambda v: v >= 1, "rule": rule, "label": label}
+
+
+def _non_negative(rule: str = ">= 0", label: str | None = None) -> dict[str, Any]:
+    return {"check": lambda v: v >= 0, "rule": rule, "label": label}
+
+
+def _above_zero(rule: str = "> 0") -> dict[str, Any]:
+    return {"check": lambda v: v > 0, "rule": rule}
 
 
 @dataclass
@@ -52,7 +84,7 @@ class EnvConfig:
     """The driving scenario and its options (passed to ``make_env``/``make_vec_env``)."""
 
     scenario: str = "paper"
-    stack_size: int | None = None  # None: the scenario's default (1 grey frame)
+    stack_size: int | None = _key(None, **_positive(">= 1 or null"))  # None: the scenario's default (1 grey frame)
     config: dict[str, Any] = field(default_factory=dict)  # highway-env config overrides
 
 
@@ -61,7 +93,7 @@ class ExtractorConfig:
     """Options given to every extractor (``policy_kwargs(name, **these)``)."""
 
     # the typed core options (drivefx_core.options); the speed options travel in ``options``
-    features_dim: int = OPTIONS["features_dim"].default
+    features_dim: int = _key(OPTIONS["features_dim"].default, **_positive())
     pretrained: bool = OPTIONS["pretrained"].default
     weights: str | None = OPTIONS["weights"].default
     norm: str = OPTIONS["norm"].default
@@ -84,53 +116,59 @@ class PolicyConfig:
 class PPOConfig:
     """SB3 PPO keyword arguments; the defaults are SB3's own (checked by a test)."""
 
-    learning_rate: float = 3e-4
-    n_steps: int = 2048
-    batch_size: int = 64
-    n_epochs: int = 10
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    clip_range_vf: float | None = None
+    learning_rate: float = _key(3e-4, **_above_zero())
+    n_steps: int = _key(2048, **_positive())
+    batch_size: int = _key(64, **_positive())  # >= 2 with normalize_advantage: _check_ranges
+    n_epochs: int = _key(10, **_positive())
+    gamma: float = _key(0.99, check=lambda v: 0 < v <= 1, rule="in (0, 1]")
+    gae_lambda: float = _key(0.95, check=lambda v: 0 <= v <= 1, rule="in [0, 1]")
+    clip_range: float = _key(0.2, **_above_zero())
+    clip_range_vf: float | None = _key(None, **_above_zero("> 0 or null"))
     normalize_advantage: bool = True
-    ent_coef: float = 0.0
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
+    ent_coef: float = _key(0.0, **_non_negative())
+    vf_coef: float = _key(0.5, **_non_negative())
+    max_grad_norm: float = _key(0.5, **_above_zero())
     use_sde: bool = False
-    sde_sample_freq: int = -1
-    target_kl: float | None = None
-    stats_window_size: int = 100
-    device: str = "auto"
+    sde_sample_freq: int = _key(-1, check=lambda v: v >= -1, rule=">= -1")
+    target_kl: float | None = _key(None, **_above_zero("> 0 or null"))
+    stats_window_size: int = _key(100, **_positive())
+    device: str = _key("auto", kind="device")
 
 
 @dataclass
 class TrainConfig:
-    steps: int = 100_000
-    n_envs: int = 1
-    checkpoint_freq: int = 10_000  # env steps between checkpoints; 0 = none
-    keep_checkpoints: int = 2
+    steps: int = _key(100_000, check=lambda v: 1 <= v <= MAX_TRAIN_STEPS, label="train.steps (--steps)",
+                      rule=f"a positive integer up to {MAX_TRAIN_STEPS:,}")
+    n_envs: int = _key(1, check=lambda v: 1 <= v <= TRAIN_SEED_STRIDE, rule=f"in [1, {TRAIN_SEED_STRIDE}]")
+    #: env steps between checkpoints; 0 = none
+    checkpoint_freq: int = _key(10_000, **_non_negative(">= 0 (0 = no checkpoints)"))
+    keep_checkpoints: int = _key(2, **_positive())
     progress: bool = True  # rich progress bar (only on a terminal)
-    torch_threads: int = 0  # 0 = torch's default
+    torch_threads: int = _key(0, **_non_negative(">= 0 (0 = torch default)"))  # 0 = torch's default
     allocator: str = DEFAULT_ALLOCATOR  # "keep": reuse freed memory (drivefx_core.allocator)
-    vec_env: str = "subproc"  # n_envs > 1: "subproc" (a process per env) or "dummy" (in-process)
+    #: n_envs > 1: "subproc" (a process per env) or "dummy" (in-process)
+    vec_env: str = _key("subproc", check=lambda v: v in ("subproc", "dummy"), rule="'subproc' or 'dummy'")
 
 
 @dataclass
 class EvalConfig:
-    episodes: int = 10  # final evaluation (the paper averages 10 races)
-    freq: int = 10_000  # env steps between periodic evaluations; 0 = none
-    periodic_episodes: int = 5
-    first_seed: int = EVAL_SEED_FLOOR
+    episodes: int = _key(10, **_positive())  # final evaluation (the paper averages 10 races)
+    #: env steps between periodic evaluations; 0 = none
+    freq: int = _key(10_000, **_non_negative(">= 0 (0 = no periodic evaluation)"))
+    periodic_episodes: int = _key(5, **_positive())
+    first_seed: int = _key(EVAL_SEED_FLOOR, check=lambda v: v >= EVAL_SEED_FLOOR,
+                           rule=f">= {EVAL_SEED_FLOOR} (training seeds stay below it)")
     deterministic: bool = True
 
 
 @dataclass
 class StudyConfig:
-    extractors: list[str] = field(default_factory=lambda: list(PAPER_EXTRACTORS))
-    seeds: int = 3
-    first_seed: int = 0
+    extractors: list[str] = _key(factory=lambda: list(PAPER_EXTRACTORS), check=bool, rule="a non-empty list")
+    seeds: int = _key(3, **_positive("a positive integer", "study.seeds (--seeds)"))
+    first_seed: int = 0  # with seeds: the range check in _check_ranges
     pretrained: bool = False
-    jobs: int = 1  # trials at once on this machine, each in its own process; 0 = cores // n_envs
+    #: trials at once on this machine, each in its own process; 0 = cores // n_envs
+    jobs: int = _key(1, **_non_negative(">= 0 (0 = auto: cores // train.n_envs)", "study.jobs (--jobs)"))
 
 
 SECTIONS: dict[str, type] = {
@@ -463,113 +501,49 @@ def _device(key: str, v: Any) -> str:
     return v
 
 
+#: converters by the annotation of a field (``X | None``: ``None`` or an X), or by its ``kind``
+_BY_TYPE: dict[str, Any] = {
+    "int": _as_int, "float": _as_float, "bool": _as_bool, "str": _as_str, "list[int]": _as_int_list,
+    "list[str]": _as_str_list, "dict[str,Any]": _as_dict, "device": _device,
+}
+
+
+def _converter(f: dataclasses.Field) -> Any:
+    kind = f.metadata.get("kind") or str(f.type).replace(" ", "")
+    if kind.endswith("|None"):
+        return _opt(_BY_TYPE[kind[: -len("|None")]])
+    return _BY_TYPE[kind]
+
+
+#: section -> key -> converter, derived from the dataclasses (one schema)
 _CONVERTERS: dict[str, dict[str, Any]] = {
-    "env": {"scenario": _as_str, "stack_size": _opt(_as_int), "config": _as_dict},
-    "extractor": {
-        "features_dim": _as_int,
-        "pretrained": _as_bool,
-        "weights": _opt(_as_str),
-        "norm": _as_str,
-        "resize": _as_bool,
-        "options": _as_dict,
-    },
-    "policy": {"pi": _as_int_list, "vf": _as_int_list, "log_std_init": _as_float},
-    "ppo": {
-        "learning_rate": _as_float,
-        "n_steps": _as_int,
-        "batch_size": _as_int,
-        "n_epochs": _as_int,
-        "gamma": _as_float,
-        "gae_lambda": _as_float,
-        "clip_range": _as_float,
-        "clip_range_vf": _opt(_as_float),
-        "normalize_advantage": _as_bool,
-        "ent_coef": _as_float,
-        "vf_coef": _as_float,
-        "max_grad_norm": _as_float,
-        "use_sde": _as_bool,
-        "sde_sample_freq": _as_int,
-        "target_kl": _opt(_as_float),
-        "stats_window_size": _as_int,
-        "device": _device,
-    },
-    "train": {
-        "steps": _as_int,
-        "n_envs": _as_int,
-        "checkpoint_freq": _as_int,
-        "keep_checkpoints": _as_int,
-        "progress": _as_bool,
-        "torch_threads": _as_int,
-        "allocator": _as_str,
-        "vec_env": _as_str,
-    },
-    "eval": {
-        "episodes": _as_int,
-        "freq": _as_int,
-        "periodic_episodes": _as_int,
-        "first_seed": _as_int,
-        "deterministic": _as_bool,
-    },
-    "study": {
-        "extractors": _as_str_list,
-        "seeds": _as_int,
-        "first_seed": _as_int,
-        "pretrained": _as_bool,
-        "jobs": _as_int,
-    },
+    name: {f.name: _converter(f) for f in dataclasses.fields(klass)} for name, klass in SECTIONS.items()
 }
 
 
 def _check_ranges(c: Config) -> None:
-    p, t, e, s = c.ppo, c.train, c.eval, c.study
-    _check(p.learning_rate > 0, "ppo.learning_rate", "> 0", p.learning_rate)
-    _check(p.n_steps >= 1, "ppo.n_steps", ">= 1", p.n_steps)
-    _check(p.batch_size >= 1, "ppo.batch_size", ">= 1", p.batch_size)
+    """Every field's own check (its metadata), then the checks that read several keys."""
+    for name in SECTIONS:
+        section = getattr(c, name)
+        for f in dataclasses.fields(section):
+            rule = f.metadata.get("check")
+            v = getattr(section, f.name)
+            if rule is not None and (v is not None or not str(f.type).replace(" ", "").endswith("|None")):
+                check, text, label = rule
+                _check(bool(check(v)), label or f"{name}.{f.name}", text, v)
+    p, t, s = c.ppo, c.train, c.study
     if p.normalize_advantage:
         _check(
             p.batch_size >= 2, "ppo.batch_size", ">= 2 when ppo.normalize_advantage is true (SB3)",
             p.batch_size,
         )
-    _check(p.n_epochs >= 1, "ppo.n_epochs", ">= 1", p.n_epochs)
-    _check(0 < p.gamma <= 1, "ppo.gamma", "in (0, 1]", p.gamma)
-    _check(0 <= p.gae_lambda <= 1, "ppo.gae_lambda", "in [0, 1]", p.gae_lambda)
-    _check(p.clip_range > 0, "ppo.clip_range", "> 0", p.clip_range)
-    if p.clip_range_vf is not None:
-        _check(p.clip_range_vf > 0, "ppo.clip_range_vf", "> 0 or null", p.clip_range_vf)
-    _check(p.ent_coef >= 0, "ppo.ent_coef", ">= 0", p.ent_coef)
-    _check(p.vf_coef >= 0, "ppo.vf_coef", ">= 0", p.vf_coef)
-    _check(p.max_grad_norm > 0, "ppo.max_grad_norm", "> 0", p.max_grad_norm)
-    _check(p.sde_sample_freq >= -1, "ppo.sde_sample_freq", ">= -1", p.sde_sample_freq)
-    if p.target_kl is not None:
-        _check(p.target_kl > 0, "ppo.target_kl", "> 0 or null", p.target_kl)
-    _check(p.stats_window_size >= 1, "ppo.stats_window_size", ">= 1", p.stats_window_size)
-    _check(1 <= t.steps <= MAX_TRAIN_STEPS, "train.steps (--steps)",
-           f"a positive integer up to {MAX_TRAIN_STEPS:,}", t.steps)
-    _check(1 <= t.n_envs <= TRAIN_SEED_STRIDE, "train.n_envs", f"in [1, {TRAIN_SEED_STRIDE}]", t.n_envs)
-    _check(t.checkpoint_freq >= 0, "train.checkpoint_freq", ">= 0 (0 = no checkpoints)", t.checkpoint_freq)
-    _check(t.keep_checkpoints >= 1, "train.keep_checkpoints", ">= 1", t.keep_checkpoints)
-    _check(t.torch_threads >= 0, "train.torch_threads", ">= 0 (0 = torch default)", t.torch_threads)
     check_allocator(t.allocator)
-    _check(t.vec_env in ("subproc", "dummy"), "train.vec_env", "'subproc' or 'dummy'", t.vec_env)
-    _check(e.episodes >= 1, "eval.episodes", ">= 1", e.episodes)
-    _check(e.freq >= 0, "eval.freq", ">= 0 (0 = no periodic evaluation)", e.freq)
-    _check(e.periodic_episodes >= 1, "eval.periodic_episodes", ">= 1", e.periodic_episodes)
-    _check(
-        e.first_seed >= EVAL_SEED_FLOOR, "eval.first_seed",
-        f">= {EVAL_SEED_FLOOR} (training seeds stay below it)", e.first_seed,
-    )
-    _check(s.seeds >= 1, "study.seeds (--seeds)", "a positive integer", s.seeds)
     last = s.first_seed + s.seeds - 1
     if not (0 <= s.first_seed and last <= MAX_TRIAL_SEED):
         raise ConfigError(
             f"the study's seeds must lie in [0, {MAX_TRIAL_SEED}]: study.first_seed={s.first_seed} with "
             f"study.seeds={s.seeds} (--seeds) gives seeds {s.first_seed}..{last}; lower one of them."
         )
-    _check(bool(s.extractors), "study.extractors", "a non-empty list", s.extractors)
-    _check(s.jobs >= 0, "study.jobs (--jobs)", ">= 0 (0 = auto: cores // train.n_envs)", s.jobs)
-    if c.env.stack_size is not None:
-        _check(c.env.stack_size >= 1, "env.stack_size", ">= 1 or null", c.env.stack_size)
-    _check(c.extractor.features_dim >= 1, "extractor.features_dim", ">= 1", c.extractor.features_dim)
 
 
 def check_trial_seed(seed: int) -> int:
