@@ -41,12 +41,15 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
                     "drivefx_core.integrity", "drivefx_core.baselines")),
     ("trial", ("drivefx_core.trial", "drivefx_core.trial.*")),
     ("executors", ("drivefx_core.executors", "drivefx_core.executors.*")),
-    # reading study folders and their statistics: the study's summary uses them, the report more
-    ("results", ("drivefx_core.report.data", "drivefx_core.report.stats")),
+    # reading study folders and their statistics: the study's summary uses them, the report more;
+    # and the figure helpers (Agg backend, DPI, save) that the report and the robustness images share
+    ("results", ("drivefx_core.report.data", "drivefx_core.report.stats", "drivefx_core.report.figures")),
     ("study", ("drivefx_core.study", "drivefx_core.study.*")),
-    ("analysis", ("drivefx_core.measure", "drivefx_core.measure.*", "drivefx_core.report",
-                  "drivefx_core.report.*", "drivefx_core.robustness", "drivefx_core.robustness.*",
-                  "drivefx_core.export")),
+    # the analysis side, one layer per part: each reads what the ones below it wrote
+    ("measure", ("drivefx_core.measure", "drivefx_core.measure.*")),
+    ("robustness", ("drivefx_core.robustness", "drivefx_core.robustness.*")),
+    ("report", ("drivefx_core.report", "drivefx_core.report.*")),
+    ("export", ("drivefx_core.export",)),
     ("cli", ("drivefx_core.cli", "drivefx_core.cli.*")),
 )
 

@@ -1,5 +1,9 @@
 """Measured cost of extractors and scenarios: the engine of ``drivefx bench``.
 
+One job, over 500 lines: each section is one of the measurements ``drivefx bench`` reports
+(extractor cost, peak memory in a worker subprocess, env steps/s, end-to-end PPO), and they
+share the machine record, the worker protocol and the partial-results dict a stopped bench prints.
+
 Everything here measures; nothing is estimated. Timings use
 ``time.perf_counter`` around the work, with ``torch.cuda.synchronize`` before
 and after on CUDA, warm-up calls first, and the median of the repetitions.
