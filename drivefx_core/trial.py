@@ -62,6 +62,7 @@ from drivefx_core.extractor import (
 from drivefx_core.interrupt import Interrupted, stop_on_signals
 from drivefx_core.interrupt import describe as describe_interrupt
 from drivefx_core.interrupt import received as received_signal
+from drivefx_core.model.norm import LEGACY_NORM
 from drivefx_core.progress import RichProgressCallback, evaluating, progress_enabled
 from drivefx_core.provenance import (
     atomic_save_model,
@@ -158,10 +159,18 @@ class TrialSpec:
         return bool(self.extractor_kwargs.get("pretrained") or self.extractor_kwargs.get("weights"))
 
     def settings(self) -> dict[str, Any]:
-        """What the fingerprint covers: extractor, its kwargs, seed, result-relevant config."""
+        """What the fingerprint covers: extractor, its kwargs, seed, result-relevant config.
+
+        ``norm="freeze"`` is left out of the kwargs: trials before drivefx wrote ``norm``
+        into BatchNorm arms' settings ran ``freeze`` (the default then) and recorded
+        nothing, so a ``freeze`` trial keeps the fingerprint it always had.
+        """
+        kwargs = dict(self.extractor_kwargs)
+        if kwargs.get("norm") == LEGACY_NORM:
+            del kwargs["norm"]
         return {
             "extractor": self.extractor,
-            "extractor_kwargs": dict(self.extractor_kwargs),
+            "extractor_kwargs": kwargs,
             "seed": int(self.seed),
             "config": fingerprint_settings(Config.from_dict(self.config)),
         }

@@ -10,17 +10,26 @@ from drivefx_core.provenance import fingerprint
 from drivefx_core.study import plan_study
 
 PINNED = {
-    # (extractors, overrides) -> {(extractor, seed): fingerprint}, study settings fingerprint
+    # (extractors, overrides) -> {(extractor, seed): fingerprint}, study settings fingerprint.
+    # Study settings fingerprints changed on purpose once (issue #24): extractor.norm left
+    # them (BatchNorm arms' trial settings name it); resume compares old records without it.
     "paper defaults": (
         ["nature_cnn", "sam_msnet"], {},
         {("nature_cnn", 0): "5559829e3c7ecbe8", ("sam_msnet", 0): "856617e39dc0c3b9",
          ("nature_cnn", 1): "eb50713240a9c17d", ("sam_msnet", 1): "627c2d4d7ef0a23c"},
-        "9d7a2d9e9be72f5c",
+        "ccc655e6eb2822cf",
     ),
+    # resnet18 under norm=freeze, drivefx's default until issue #24: the fingerprints it had
+    "overrides, freeze": (
+        ["resnet18"], {"extractor.features_dim": 128, "ppo.gamma": 0.95, "extractor.norm": "freeze"},
+        {("resnet18", 0): "78ecaa6ac76dc412", ("resnet18", 1): "5f1a102178fd3b3a"},
+        "3cab460f24672d8e",
+    ),
+    # ... and under today's default, calibrate: a different network, so other fingerprints
     "overrides": (
         ["resnet18"], {"extractor.features_dim": 128, "ppo.gamma": 0.95},
-        {("resnet18", 0): "78ecaa6ac76dc412", ("resnet18", 1): "5f1a102178fd3b3a"},
-        "06a2bec2552adf7d",
+        {("resnet18", 0): "21694b2e0afef7c2", ("resnet18", 1): "bf91599d285895fd"},
+        "3cab460f24672d8e",
     ),
 }
 
@@ -31,3 +40,17 @@ def test_fingerprints_are_unchanged(tmp_path):
         got = {(s.extractor, s.seed): s.fingerprint for s in plan.specs}
         assert got == trials, name
         assert fingerprint(plan.settings) == settings, name
+
+
+def test_a_study_recorded_with_norm_in_its_settings_still_compares_equal():
+    """study.json files written before issue #24 hold extractor.norm='freeze' in their settings."""
+    import json
+
+    from drivefx_core.config import resolve_rollout
+    from drivefx_core.study.settings import build_config, comparable_settings, study_settings
+    from tests.conftest import REPO
+
+    old = json.loads((REPO / "results" / "paper-cpu" / "study.json").read_text())
+    assert old["settings"]["extractor"]["norm"] == "freeze"
+    cfg, _ = resolve_rollout(build_config(REPO / "configs" / "paper-cpu.toml"))
+    assert fingerprint(comparable_settings(old["settings"])) == fingerprint(study_settings(cfg))

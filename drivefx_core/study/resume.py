@@ -29,6 +29,7 @@ from drivefx_core.provenance import (
 )
 from drivefx_core.study.folders import LOCK_FILE, STUDY_FILE, export_source, is_export
 from drivefx_core.study.record import StudyPlan
+from drivefx_core.study.settings import comparable_settings
 from drivefx_core.trial import check_trial_folder
 from drivefx_core.trialfolder import CONFIG_FILE, STATUS_FILE, UNTRAINED_FILE
 
@@ -63,9 +64,10 @@ def check_existing_study(plan: StudyPlan) -> None:
                 f"output folder {str(out)!r} is not empty and holds no drivefx study (study.json); "
                 "use a new or empty --out folder."
             )
-    elif old.get("settings_fingerprint") != fingerprint(plan.settings):
+    elif (old.get("settings_fingerprint") != fingerprint(plan.settings)
+          and fingerprint(comparable_settings(old.get("settings") or {})) != fingerprint(plan.settings)):
         refuse_other_settings(
-            f"study {str(out)!r} was run", old.get("settings", {}), plan.settings,
+            f"study {str(out)!r} was run", comparable_settings(old.get("settings") or {}), plan.settings,
             "rerun with the same settings to resume or extend it, or use another --out folder.",
         )
     for spec in plan.specs:

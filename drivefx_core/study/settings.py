@@ -41,5 +41,20 @@ def build_config(
 
 
 def study_settings(config: Config) -> dict[str, Any]:
-    """What every trial of a study shares; a rerun must match it exactly."""
-    return {**fingerprint_settings(config), "extractor": asdict(config.extractor)}
+    """What every trial of a study shares; a rerun must match it exactly.
+
+    ``extractor.norm`` is left out: it matters only to BatchNorm arms, whose trial
+    settings name it (:func:`drivefx_core.study.validate.with_norm`), so a change of
+    the mode (or of drivefx's default) is caught trial by trial and leaves studies
+    of arms without BatchNorm resumable. Records written before this rule held it:
+    :func:`comparable_settings` drops it from them too.
+    """
+    return comparable_settings({**fingerprint_settings(config), "extractor": asdict(config.extractor)})
+
+
+def comparable_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """A study's recorded settings as :func:`study_settings` writes them now (``extractor.norm`` out)."""
+    out = dict(settings)
+    if isinstance(out.get("extractor"), Mapping):
+        out["extractor"] = {k: v for k, v in out["extractor"].items() if k != "norm"}
+    return out
