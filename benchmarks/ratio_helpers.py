@@ -113,7 +113,17 @@ def _ppo_worker(args: Mapping[str, Any]) -> dict[str, Any]:
     name, scenario = kw.pop("extractor"), kw.pop("scenario")
     kw.pop("threads", None)
     apply_allocator(kw.pop("allocator", "system"))
+    vec_env = kw.pop("vec_env", None)
+    if vec_env is not None:  # train.vec_env for the bench's envs (drivefx_core.scenarios.vec)
+        import functools
+
+        from drivefx_core.measure import bench
+        from drivefx_core.scenarios import make_vec_env
+
+        bench.make_vec_env = functools.partial(make_vec_env, vec_env=vec_env)
     out = ppo_throughput(name, scenario, **kw)
+    if vec_env is not None:
+        out["vec_env"] = "DummyVecEnv" if kw.get("n_envs", 1) == 1 or vec_env == "dummy" else "SubprocVecEnv"
     out.update(threads=torch.get_num_threads(), omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"))
     return out
 
