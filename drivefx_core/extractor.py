@@ -37,6 +37,7 @@ from drivefx_core.options import (
     PAPER_OBS_SHAPE,
     SPEED_DEFAULTS,
     check_fused_adam,
+    default,
 )
 from drivefx_core.registry import get_registry
 
@@ -119,6 +120,9 @@ def policy_kwargs(
     spec = get_registry().get(extractor)
     check_fused_adam(fused_adam)
     split_options(spec, dict(extractor_kwargs, features_dim=features_dim))
+    # norm written out: a saved model reloads with the mode it trained with, whatever the
+    # default is then (models saved without it reload as the default of their time, freeze)
+    extractor_kwargs.setdefault("norm", default("norm"))
     out = {
         "features_extractor_class": DrivefxExtractor,
         "features_extractor_kwargs": dict(

@@ -17,8 +17,8 @@ def test_check_sam_and_the_example_plugin_passes_and_prints_the_table():
     assert proc.returncode == 0, proc.stdout + proc.stderr
     rows = [ln for ln in proc.stdout.splitlines() if ln.startswith("│")]
     assert sorted(r.split("│")[1].strip() for r in rows) == sorted([*SAM, "example_tiny_cnn"])
-    for row in rows:  # three checks, each passed with its time
-        assert row.count("pass ") == 3 and "FAIL" not in row, row
+    for row in rows:  # four checks (the signal check included), each passed with its time
+        assert row.count("pass ") == 4 and "FAIL" not in row, row
     assert "ppo learn" in proc.stdout and f"{len(SAM) + 1} passed, 0 failed" in proc.stdout
 
 
@@ -37,6 +37,7 @@ def test_a_broken_extractor_or_plugin_makes_it_exit_1(tmp_path):
     assert [c["check"] for c in rows["tp_small"]["checks"]] == [
         "forward/backward/batch (1, 150, 150)",
         "forward/backward/batch (4, 150, 150)",
+        "signal on paper frames",
     ]
     halfused = rows["tp_halfused"]["checks"][0]
     assert not halfused["passed"] and halfused["seconds"] > 0
