@@ -83,6 +83,9 @@ def main(argv: list[str] | None = None) -> int:
                         "(N envs, SubprocVecEnv), dummyN (N envs in the trial's process, "
                         "train.vec_env='dummy'); e.g. 1,subproc2,dummy2,dummy4. A rollout is "
                         "n_steps in all: n_steps / N per env")
+    p.add_argument("--norm", default=None,
+                   help="extractor.norm for every arm (e.g. freeze: what the committed study's "
+                        "BatchNorm arms ran; the bench does not calibrate BatchNorm statistics)")
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "profile_protocol"))
     args = p.parse_args(argv)
     cfg = load_config(args.config)
@@ -101,7 +104,9 @@ def main(argv: list[str] | None = None) -> int:
         for backend in args.backends.split(","):
             for layout in args.vec_envs.split(","):
                 kind, n_envs = layout_of(layout)
-                extra = {} if kind is None else {"vec_env": kind}
+                extra: dict = {} if kind is None else {"vec_env": kind}
+                if args.norm:
+                    extra["extractor_kwargs"] = {"norm": args.norm}
                 row = ppo_in_subprocess(arm, cfg.env.scenario, env=PASSIVE, threads=1, n_envs=n_envs,
                                         rollout=cfg.ppo.n_steps, iterations=args.iterations,
                                         n_epochs=cfg.ppo.n_epochs, batch_size=cfg.ppo.batch_size,
