@@ -38,6 +38,7 @@ from drivefx_core.options import (
     SPEED_DEFAULTS,
     check_fused_adam,
     default,
+    resolve_norm,
 )
 from drivefx_core.registry import get_registry
 
@@ -122,7 +123,8 @@ def policy_kwargs(
     split_options(spec, dict(extractor_kwargs, features_dim=features_dim))
     # norm written out: a saved model reloads with the mode it trained with, whatever the
     # default is then (models saved without it reload as the default of their time, freeze)
-    extractor_kwargs.setdefault("norm", default("norm"))
+    extractor_kwargs["norm"] = resolve_norm(extractor_kwargs.get("norm", default("norm")),
+                                            bool(extractor_kwargs.get("pretrained") or extractor_kwargs.get("weights")))
     out = {
         "features_extractor_class": DrivefxExtractor,
         "features_extractor_kwargs": dict(

@@ -25,7 +25,7 @@ PAPER_OBS_SHAPE: tuple[int, int, int] = (1, 150, 150)
 #: (SB3 would give NatureCNN linear heads ([]) and every other extractor [64, 64]).
 DEFAULT_HEAD: tuple[int, ...] = (64, 64)
 
-NORM_MODES: tuple[str, ...] = ("calibrate", "freeze", "train", "group")
+NORM_MODES: tuple[str, ...] = ("auto", "group", "calibrate", "freeze", "train")
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "auto")
 CHANNELS_LAST_VALUES: tuple[Any, ...] = (False, True, "auto")
 FUSED_ADAM_VALUES: tuple[Any, ...] = (False, True, "auto")
@@ -98,9 +98,10 @@ CORE_OPTION_TABLE: tuple[CoreOption, ...] = (
     CoreOption("pretrained", False, "load pretrained weights (refused for extractors without; "
                "prefer `--pretrained`)", config_field=True),
     CoreOption("weights", None, "explicit local weights file (implies pretrained)", config_field=True),
-    CoreOption("norm", "calibrate", "BatchNorm handling: `calibrate` (statistics from the scenario's "
-               "frames at initialisation, then frozen), `freeze`, `train` or `group`", _norm,
-               config_field=True),
+    CoreOption("norm", "auto", "BatchNorm handling: `auto` (`group` from scratch, `freeze` with "
+               "pretrained weights; decided per arm at planning and recorded), `group`, `calibrate` "
+               "(statistics from the scenario's frames at initialisation, then frozen), `freeze` or "
+               "`train` (docs/extractors.md, \"BatchNorm from scratch\")", _norm, config_field=True),
     CoreOption("resize", False, "resize frames to the backbone's native size first", config_field=True),
     CoreOption("precision", "fp32", "speed option: `fp32`, `bf16` (autocast in the extractor) or "
                "`auto` (measured per backbone); changes numerics", _precision, "speed", auto=True),
@@ -132,6 +133,15 @@ DEFAULT_FEATURES_DIM: int = OPTIONS["features_dim"].default
 def default(name: str) -> Any:
     """The default of core option ``name``."""
     return OPTIONS[name].default
+
+
+def resolve_norm(norm: Any, pretrained: bool = False) -> str:
+    """The concrete BatchNorm mode of ``norm``: ``auto`` is ``freeze`` with pretrained weights
+    (their ImageNet statistics) and ``group`` from scratch (docs/extractors.md, "BatchNorm
+    from scratch": the mode the ablation chose); any other mode is itself."""
+    if norm is None or norm == "auto":
+        return "freeze" if pretrained else "group"
+    return str(norm)
 
 
 def check_option(name: str, value: Any) -> None:
@@ -174,4 +184,5 @@ __all__ = [
     "check_option",
     "check_speed_options",
     "default",
+    "resolve_norm",
 ]

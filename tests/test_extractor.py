@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+import torchvision
 from stable_baselines3 import PPO
 from stable_baselines3.common.envs import FakeImageEnv
 from torch import nn
@@ -53,7 +54,7 @@ def test_unknown_option_lists_accepted_ones():
 
 
 def test_bad_norm_mode_and_features_dim():
-    with pytest.raises(ConfigError, match="freeze, train, group"):
+    with pytest.raises(ConfigError, match="auto, group, calibrate, freeze, train"):
         policy_kwargs("resnet18", norm="batch")
     with pytest.raises(ConfigError, match="positive integer"):
         policy_kwargs("resnet18", features_dim=0)
@@ -83,8 +84,18 @@ def test_batchnorm_freeze_survives_train():
     assert torch.equal(before, _bn(ext)[0].running_mean)  # statistics do not drift
 
 
-def test_calibrate_is_the_default_estimates_statistics_once_then_freezes_them():
+def test_the_default_is_group_from_scratch_and_freeze_with_pretrained_weights(tmp_path):
     ext = build_extractor("resnet18")
+    assert ext.norm == "group" and not _bn(ext)  # norm=auto: GroupNorm from scratch
+    path = tmp_path / "r18.pth"
+    torch.save(torchvision.models.resnet18().state_dict(), path)
+    pre = build_extractor("resnet18", weights=str(path))
+    assert pre.norm == "freeze" and _bn(pre)  # ImageNet's statistics kept
+    assert policy_kwargs("resnet18")["features_extractor_kwargs"]["norm"] == "group"  # saved concrete
+
+
+def test_calibrate_estimates_statistics_once_then_freezes_them():
+    ext = build_extractor("resnet18", norm="calibrate")
     assert ext.norm == "calibrate" and ext.needs_calibration
     with pytest.raises(ConfigError, match="calibrate_norm"):
         ext(torch.rand(2, 1, 150, 150))  # uncalibrated: refused, never silently blind
@@ -103,7 +114,7 @@ def test_calibrate_is_the_default_estimates_statistics_once_then_freezes_them():
 
 
 def test_calibrate_is_a_no_op_without_batchnorm_or_with_pretrained_statistics():
-    ext = build_extractor("nature_cnn")
+    ext = build_extractor("nature_cnn", norm="calibrate")
     assert not ext.needs_calibration and "norm_calibrated" not in ext.state_dict()
     ext(torch.rand(2, 1, 150, 150))
 

@@ -25,10 +25,11 @@ PINNED = {
         {("resnet18", 0): "78ecaa6ac76dc412", ("resnet18", 1): "5f1a102178fd3b3a"},
         "3cab460f24672d8e",
     ),
-    # ... and under today's default, calibrate: a different network, so other fingerprints
+    # ... and under today's default from scratch, norm=auto -> group: another network, so
+    # other fingerprints (the arm's settings name its mode)
     "overrides": (
         ["resnet18"], {"extractor.features_dim": 128, "ppo.gamma": 0.95},
-        {("resnet18", 0): "21694b2e0afef7c2", ("resnet18", 1): "bf91599d285895fd"},
+        {("resnet18", 0): "22c8b40d71cd874b", ("resnet18", 1): "21108a8032d592df"},
         "3cab460f24672d8e",
     ),
 }

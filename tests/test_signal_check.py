@@ -55,7 +55,7 @@ def test_the_blind_network_of_the_committed_study_fails_with_its_numbers_and_cau
 
 def test_calibrated_batchnorm_sees_and_learns(frames):
     a, calib = frames
-    report = measure_signal("mobilenet_v3_small", a, {}, calibration_frames=calib)
+    report = measure_signal("mobilenet_v3_small", a, {"norm": "calibrate"}, calibration_frames=calib)
     assert report.norm == "calibrate" and report.passed()
     assert report.spread_acting > MIN_SPREAD * 10
     assert report.min_gradient_ratio > MIN_GRADIENT_RATIO * 10
@@ -84,7 +84,7 @@ def test_a_network_that_truly_gets_no_gradient_fails(frames):
 
 def test_zero_initialised_residual_gates_are_not_counted_dead(frames):
     a, calib = frames
-    report = measure_signal("timm/resnet10t", a, {}, calibration_frames=calib)
+    report = measure_signal("timm/resnet10t", a, {"norm": "calibrate"}, calibration_frames=calib)
     assert report.gated_layers, "timm's zero_init_last leaves branch convs without gradient at step 0"
     assert report.passed()
 
@@ -124,7 +124,7 @@ def test_plan_records_the_signal_per_arm_and_norm_in_batchnorm_arms_settings(tmp
     assert arms["mobilenet_v3_small"].signal["passed"] is True
     assert arms["nature_cnn"].signal["spread_acting"] > MIN_SPREAD
     kw = {s.extractor: dict(s.extractor_kwargs) for s in plan.specs}
-    assert kw["mobilenet_v3_small"]["norm"] == "calibrate"  # a BatchNorm arm names its mode
+    assert kw["mobilenet_v3_small"]["norm"] == "group"  # a BatchNorm arm names its (auto) mode
     assert "norm" not in kw["nature_cnn"]  # arms without BatchNorm keep their fingerprints
     with pytest.raises(DrivefxError, match="--allow-blind"):
         plan_study(["mobilenet_v3_small"], steps=64, seeds=1, out=tmp_path / "t",

@@ -54,7 +54,7 @@ import numpy as np
 from drivefx_core.castcache import RolloutCastCache
 from drivefx_core.config import check_device
 from drivefx_core.errors import ConfigError, UnknownExtractorError
-from drivefx_core.extractor import build_extractor, policy_kwargs
+from drivefx_core.extractor import build_extractor, calibrate_norm, policy_kwargs
 from drivefx_core.introspect import count_parameters, flops_per_observation
 from drivefx_core.options import PAPER_OBS_SHAPE, check_fused_adam, check_speed_options
 from drivefx_core.registry import get_registry
@@ -417,6 +417,8 @@ def ppo_throughput(
             n_epochs=n_epochs, device=dev, seed=seed, verbose=0,
             policy_kwargs=policy_kwargs(extractor, **dict(extractor_kwargs or {}), **skw),
         )
+        # norm=calibrate: statistics from this scenario's frames, as a trial's are
+        calibrate_norm(model, scenario=scenario, seed=seed, **({"config": env_config} if env_config else {}))
         per_iter = n_steps * n_envs
         # warm-up iteration (oneDNN primitives, first renders) with one epoch: not timed
         model.n_epochs = 1

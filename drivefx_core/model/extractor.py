@@ -39,6 +39,7 @@ from drivefx_core.options import (
     check_option,
     check_speed_options,
     default,
+    resolve_norm,
 )
 from drivefx_core.registry import get_registry
 from drivefx_core.spec import BuildContext, ExtractorSpec
@@ -156,9 +157,10 @@ class ConcreteExtractor(BaseFeaturesExtractor):
     :param features_dim: size of the features handed to the policy and value heads.
     :param pretrained: load the spec's pretrained weights (never downloaded; see ``weights``).
     :param weights: explicit local weights file (safetensors or torch state dict); implies pretrained.
-    :param norm: BatchNorm handling, ``calibrate`` | ``freeze`` | ``train`` | ``group`` (see
-        :mod:`drivefx_core.model.norm`); ``None``: the default, or, for a saved model that
-        recorded none, the default it was trained with (``freeze``).
+    :param norm: BatchNorm handling, ``auto`` (``group`` from scratch, ``freeze`` pretrained) |
+        ``group`` | ``calibrate`` | ``freeze`` | ``train`` (see :mod:`drivefx_core.model.norm`);
+        a saved model that recorded none reloads with the default it was trained with
+        (``freeze``). :attr:`norm` is the concrete mode.
     :param resize: resize frames to the backbone's native size first.
     :param precision: ``fp32`` (default) | ``bf16`` (autocast in the extractor, fp32 output).
     :param channels_last: ``False`` (default) | ``True`` (NHWC weights and input).
@@ -181,7 +183,7 @@ class ConcreteExtractor(BaseFeaturesExtractor):
         features_dim: int = DEFAULT_FEATURES_DIM,
         pretrained: bool = False,
         weights: str | os.PathLike | None = None,
-        norm: str | None = None,
+        norm: str = default("norm"),
         resize: bool = default("resize"),
         precision: str = default("precision"),
         channels_last: bool | str = default("channels_last"),
@@ -189,8 +191,11 @@ class ConcreteExtractor(BaseFeaturesExtractor):
         **options: Any,
     ) -> None:
         spec = get_registry().get(extractor)
-        if norm is None:  # a model saved before norm was always recorded ran the default then
-            norm = LEGACY_NORM if _loading_saved_model.get() else default("norm")
+        if norm in (None, "auto") and _loading_saved_model.get():
+            # saved models record their concrete mode; one that recorded none was saved
+            # before drivefx wrote it, and ran the default of its time
+            norm = LEGACY_NORM
+        norm = resolve_norm(norm, bool(pretrained or weights))
         c, h, w = check_image_space(observation_space, f"extractor {spec.name!r}")
         factory_opts = split_options(
             spec,

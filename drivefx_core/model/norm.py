@@ -11,18 +11,20 @@ statistics drift with every minibatch. The modes:
   variance 1, every BatchNorm is an identity, and squeeze-and-excitation
   networks (MobileNetV3, LCNet, TinyNet) shrink every frame to the same
   features: blind (issue #24; the signal check catches it).
+- ``auto`` (the default): ``group`` from scratch, ``freeze`` with pretrained weights.
 - ``calibrate``: ``freeze`` with statistics estimated once, after SB3's
   initialisation, from real frames of the scenario (:func:`calibrate_batchnorm`;
   drivefx's trials do it, plain SB3 code calls :func:`drivefx_core.calibrate_norm`).
   Pretrained backbones keep ImageNet's statistics. Acting and learning see the
-  same network.
+  same network. TRAP: frozen statistics do not follow the weights, and ResNet-18's
+  features grow ~100x in its first PPO update, saturating the heads.
 - ``train``: SB3's behaviour, batch statistics while learning, running
   statistics while acting: two different functions.
 - ``group``: every BatchNorm2d becomes a GroupNorm with the same affine weights;
   no running statistics at all.
 
-Which one is drivefx's default was decided by a measured ablation on the paper
-task (docs/extractors.md, "BatchNorm from scratch").
+Which one is drivefx's default was decided by measurements on the paper task
+(docs/extractors.md, "BatchNorm from scratch").
 """
 
 from __future__ import annotations

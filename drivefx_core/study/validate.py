@@ -22,7 +22,7 @@ from drivefx_core.extractor import (
 )
 from drivefx_core.model.norm import has_batchnorm
 from drivefx_core.model.weights import locate_weights
-from drivefx_core.options import default
+from drivefx_core.options import default, resolve_norm
 from drivefx_core.registry import get_registry
 
 
@@ -81,8 +81,9 @@ def with_norm(kwargs: Mapping[str, Any], batchnorm: bool) -> dict[str, Any]:
     settings, never a silent one; arms without BatchNorm keep their fingerprints.
     """
     out = dict(kwargs)
-    if batchnorm and "norm" not in out:
-        out["norm"] = default("norm")
+    if batchnorm:  # "auto" (the default) made concrete, once, like the speed options
+        out["norm"] = resolve_norm(out.get("norm", default("norm")),
+                                   bool(out.get("pretrained") or out.get("weights")))
     return out
 
 
