@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from drivefx_core.extractor import build_extractor
-from drivefx_plugins import sam_msnet
+from drivefx_plugins import sam_autograd, sam_msnet
 from drivefx_plugins.classic import StemConv2d
 
 PAPER = ("sam_msnet", "mobilenet_v3_small", "squeezenet1_1", "resnet18", "nature_cnn")
@@ -42,7 +42,7 @@ def test_torch_op_block_computes_in_its_input_dtype_under_autocast():
     def run(autocast: bool):
         ff, ww, bb = (t.clone().requires_grad_(True) for t in (f, w, b))
         with torch.autocast("cpu", torch.bfloat16, enabled=autocast):
-            out = sam_msnet._AttendAndPool.apply(ff, ww, bb)
+            out = sam_autograd._AttendAndPool.apply(ff, ww, bb)
         out.backward(g)
         return out, ff.grad, ww.grad, bb.grad
 
