@@ -763,8 +763,11 @@ class _TrialRun:
 
         frames = scenario_frames(self.scenario, env_options(self.cfg.env.stack_size, self.cfg.env.config),
                                  seed=self.spec.seed)
-        return measure_signal(self.spec.extractor, frames, policy=model.policy,
-                              scenario=self.scenario).to_dict()
+        try:
+            return measure_signal(self.spec.extractor, frames, policy=model.policy,
+                                  scenario=self.scenario).to_dict()
+        except Exception as exc:  # noqa: BLE001 - a network that cannot be measured fails in training
+            return {"error": error_line(exc), "passed": None}
 
     def speed_record(self, model: Any) -> dict[str, Any]:
         """What the speed options resolved to: they change numerics, so every attempt records them."""

@@ -72,11 +72,12 @@ def _cli():
 def _files(root: Path) -> list[str]:
     """Every file under ``root``, TensorBoard event names (time, host, pid) normalised.
 
-    ``report/`` is left out: the CLI's compare writes it afterwards, whatever the executor.
+    ``report/`` and ``media/`` are left out: the CLI's compare writes them afterwards (the
+    report, and the episodes it shows), whatever the executor.
     """
     names = []
     for p in root.rglob("*"):
-        if p.is_file() and p.relative_to(root).parts[0] != "report":
+        if p.is_file() and p.relative_to(root).parts[0] not in ("report", "media"):
             rel = str(p.relative_to(root))
             names.append(re.sub(r"events\.out\.tfevents\..*$", "events.out.tfevents.*", rel))
     return sorted(names)

@@ -104,8 +104,13 @@ def check_arm_signal(
     seed = int(config.study.first_seed)
     frames = scenario_frames(config.env.scenario, opts, seed=seed)
     calib = scenario_frames(config.env.scenario, opts, seed=seed + 1)
-    report = measure_signal(name, frames, kwargs, calibration_frames=calib, scenario=config.env.scenario,
-                            net_arch=config.net_arch(), seed=seed)
+    try:
+        report = measure_signal(name, frames, kwargs, calibration_frames=calib,
+                                scenario=config.env.scenario, net_arch=config.net_arch(), seed=seed)
+    except Exception as exc:  # noqa: BLE001 - the plugin's forward raised: its trial reports it
+        # not a blind network but a broken one: each trial fails with the error and its
+        # traceback (error.txt), while the other arms run, as for any plugin that raises
+        return {"error": f"{type(exc).__name__}: {first_line(exc)}", "passed": None}
     allowed = {a for a in allow_blind}
     if not report.passed() and not allowed & {name, label, "all"}:
         raise BlindExtractorError(
