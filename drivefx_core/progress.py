@@ -66,19 +66,28 @@ def format_seconds(seconds: float | None) -> str:
 
 
 class _Mean:
-    """A weighted running mean (seconds per step, per update)."""
+    """A weighted running mean (seconds per step, per update), the first sample left out once
+    there are others: it carries the warm-up (oneDNN primitives, first renders, allocator),
+    which on a short trial is a large share of the time and would inflate every estimate."""
 
     def __init__(self) -> None:
         self.total = 0.0
         self.weight = 0.0
+        self.samples = 0
+        self.first: tuple[float, float] | None = None
 
     def add(self, seconds: float, weight: float = 1.0) -> None:
         if weight > 0 and seconds >= 0:
             self.total += seconds
             self.weight += weight
+            self.samples += 1
+            if self.first is None:
+                self.first = (seconds, weight)
 
     @property
     def value(self) -> float | None:
+        if self.samples > 1 and self.first is not None and self.weight > self.first[1]:
+            return (self.total - self.first[0]) / (self.weight - self.first[1])
         return self.total / self.weight if self.weight > 0 else None
 
 
@@ -327,6 +336,12 @@ class RichProgressCallback(BaseCallback):
     def _refresh(self, **fields: Any) -> None:
         if self._progress is not None and self._task is not None:
             self._progress.update(self._task, completed=min(self.eta.steps, self.target), **fields)
+            phase = self.eta.describe()
+            if phase.split(" ")[0] != getattr(self, "_shown_phase", None):
+                # a new phase is drawn at once: one shorter than the 4 Hz refresh (a fast
+                # evaluation) would otherwise never be on screen
+                self._shown_phase = phase.split(" ")[0]
+                self._progress.refresh()
 
     def _rate(self) -> str:
         v = self.eta.step_s.value

@@ -196,12 +196,14 @@ def _seconds(hms: str) -> float:
 
 def test_compare_in_a_terminal_shows_every_phase_and_a_true_eta(tmp_path):
     out = tmp_path / "study"
-    steps = 1024
+    # long enough that the ETA's whole-second display is well inside 20% of what is left
+    steps = 2048
+    n = steps // 128
     chunks = _run_in_pty(["compare", "nature_cnn", "--steps", str(steps), "--seeds", "1", "--out", str(out),
                           *TINY_SB3])
     frames = _frames(chunks)
     text = "\n".join(f for _, f in frames)
-    for phase in ("untrained eval", "rollout 1/8", "update 1/8", "update 8/8", "periodic eval",
+    for phase in ("untrained eval", f"rollout 1/{n}", f"update 1/{n}", f"update {n}/{n}", "periodic eval",
                   "final eval", "scripted baselines", "report"):
         assert phase in text, (phase, text[-3000:])
     # the trial ends when its result line is printed (the run's own line for it)
