@@ -197,7 +197,7 @@ def _seconds(hms: str) -> float:
 def test_compare_in_a_terminal_shows_every_phase_and_a_true_eta(tmp_path):
     out = tmp_path / "study"
     # long enough that the ETA's whole-second display is well inside 20% of what is left
-    steps = 2048
+    steps = 4096
     n = steps // 128
     chunks = _run_in_pty(["compare", "nature_cnn", "--steps", str(steps), "--seeds", "1", "--out", str(out),
                           *TINY_SB3])
