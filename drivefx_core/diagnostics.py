@@ -40,7 +40,7 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 
-from drivefx_core.signalcheck import feature_spread
+from drivefx_core.signalcheck import feature_spread, trainable_layers
 
 #: a unit is dormant when its mean |activation| is at most TAU x its layer's mean (Sokar et al.)
 TAU: float = 0.025
@@ -53,15 +53,6 @@ SUMMARY_FIELDS = (
     "explained_variance", "std",
 )
 LAYER_FIELDS = ("timesteps", "update", "layer", "grad_ratio", "update_ratio", "weight_norm")
-
-
-def _trainable_layers(module: nn.Module) -> list[tuple[str, list[torch.Tensor]]]:
-    out = []
-    for name, m in module.named_modules():
-        params = [p for p in m.parameters(recurse=False) if p.requires_grad]
-        if params:
-            out.append((name or type(m).__name__, params))
-    return out
 
 
 def _norm(tensors: Sequence[torch.Tensor]) -> float:
@@ -150,7 +141,7 @@ class LearningDiagnostics(BaseCallback):
             "feature_scale": float(features.float().abs().mean()),
             "dormant_fraction": dormant / units if units else float("nan"),
         }
-        self._before = {name: [p.detach().clone() for p in params] for name, params in _trainable_layers(ext)}
+        self._before = {name: [p.detach().clone() for p in params] for name, params in trainable_layers(ext)}
 
     def _dormancy_hook(self, name: str, acts: dict[str, list[float]]) -> Any:
         def hook(_module: nn.Module, _inputs: Any, output: Any) -> None:
@@ -177,7 +168,7 @@ class LearningDiagnostics(BaseCallback):
         ext = self.model.policy.features_extractor
         self._update += 1
         layers = []
-        for name, params in _trainable_layers(ext):
+        for name, params in trainable_layers(ext):
             w = _norm(params)
             grads = [p.grad for p in params if p.grad is not None]
             before = self._before.get(name) if self._before else None

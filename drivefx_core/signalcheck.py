@@ -150,7 +150,8 @@ def feature_spread(features: Any) -> float:
     return float(f.std(0, unbiased=False).mean() / scale)
 
 
-def _trainable_layers(module: Any) -> list[tuple[str, list[Any]]]:
+def trainable_layers(module: Any) -> list[tuple[str, list[Any]]]:
+    """``(name, trainable parameters)`` of every module that holds some itself, in module order."""
     layers = []
     for name, m in module.named_modules():
         params = [p for p in m.parameters(recurse=False) if p.requires_grad]
@@ -163,7 +164,7 @@ def _gradient_ratios(module: Any) -> dict[str, float]:
     import torch
 
     out: dict[str, float] = {}
-    for name, params in _trainable_layers(module):
+    for name, params in trainable_layers(module):
         w = torch.sqrt(sum((p.detach().float() ** 2).sum() for p in params))
         g = torch.sqrt(sum((p.grad.detach().float() ** 2).sum() for p in params if p.grad is not None)
                        + torch.zeros(()))

@@ -79,8 +79,9 @@ def test_e06_a_long_evaluation_off_a_terminal_says_what_it_will_cost(capsys):
 
 
 def test_k02_a_rerun_with_nothing_to_do_keeps_an_up_to_date_report(tmp_path, monkeypatch):
-    import drivefx_core.report as report
     from tiny_studies import invoke_cli, set_args
+
+    import drivefx_core.report as report
 
     out = tmp_path / "study"
     args = ["compare", "nature_cnn", "--steps", "64", "--seeds", "1", "--out", str(out), *set_args(TINY)]

@@ -28,7 +28,12 @@ from drivefx_core.registry import get_registry
 from drivefx_core.scenarios import get_scenario
 from drivefx_core.speed import resolve_auto_options
 from drivefx_core.study.cost import arm_cost
-from drivefx_core.study.folders import check_out_arg, check_out_dir, check_out_early, default_study_dir
+from drivefx_core.study.folders import (
+    check_out_arg,
+    check_out_dir,
+    check_out_early,
+    default_study_dir,
+)
 from drivefx_core.study.record import Arm, StudyPlan, recorded_costs, recorded_speed_decisions
 from drivefx_core.study.resume import check_existing_study
 from drivefx_core.study.settings import ConfigSource, build_config, study_settings
