@@ -8,30 +8,43 @@ command-line flags (``--steps``, ``--scenario``, ``--seeds``...).
 
 Every problem is a one-line :class:`~drivefx_core.errors.ConfigError` raised
 before anything trains. ``docs/configuration.md`` lists every key.
+
+One job: the schema. The sections' fields (name, default, type, range check), the
+:class:`Config` built and validated from them, the checks that read several keys, the
+loading order and what of a config a fingerprint covers are one declaration, read
+together. What is not the schema lives beside it: text and files to nested dicts in
+:mod:`drivefx_core.config_sources`, one value's conversion in
+:mod:`drivefx_core.config_values`; the names other modules import from those
+(``parse_value``, ``load_file``, ``check_device``...) stay importable from here.
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import inspect
-import math
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-import yaml
-
 from drivefx_core.allocator import DEFAULT_ALLOCATOR, check_allocator
-from drivefx_core.errors import ConfigError, did_you_mean, first_line
+from drivefx_core.config_sources import (  # noqa: F401  (parse_value: config's API as before)
+    deep_merge,
+    load_file,
+    normalise_overrides,
+    parse_sets,
+    parse_value,
+    set_dotted,
+)
+from drivefx_core.config_values import (  # noqa: F401  (check_device: config's API as before)
+    as_dict,
+    as_int,
+    check_device,
+    converter,
+    require,
+)
+from drivefx_core.errors import ConfigError, did_you_mean
 from drivefx_core.options import CONFIG_OPTIONS, DEFAULT_HEAD, OPTIONS
-
-try:
-    import tomllib
-except ModuleNotFoundError:  # Python 3.10: the same parser, as a package
-    import tomli as tomllib  # type: ignore[no-redef]
 
 PAPER_EXTRACTORS: tuple[str, ...] = ("sam_msnet", "mobilenet_v3_small", "squeezenet1_1", "resnet18")
 
@@ -210,314 +223,12 @@ def ppo_signature() -> dict[str, inspect.Parameter]:
     return {k: v for k, v in inspect.signature(PPO.__init__).parameters.items() if k != "self"}
 
 
-# -- value parsing ------------------------------------------------------------
-
-
-def parse_value(text: str) -> Any:
-    """A ``--set`` value: a TOML literal (``1e-4``, ``true``, ``[64, 64]``, ``"x"``), else YAML
-    (``null``, ``{a: 1}``, bare words), else the text itself."""
-    text = text.strip()
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        pass
-    try:
-        value = yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
-    check_expanded_size(value, f"--set value {text[:40]!r}")
-    return value
-
-
-#: values a config may hold once YAML aliases are expanded; drivefx's own configs hold
-#: under 200, and a 2 KB file of nested anchors expands to millions (an "alias bomb")
-MAX_CONFIG_VALUES = 100_000
-
-
-def check_expanded_size(data: Any, source: str) -> None:
-    """Refuse data that YAML aliases make huge or circular, before anything copies it.
-
-    ``yaml.safe_load`` keeps an alias as a shared object, so parsing is quick; it is
-    ``deepcopy``, JSON and fingerprints that expand it. Sizes are counted once per
-    shared object (memoised by ``id``), so the check itself stays quick.
-    """
-    sizes: dict[int, int] = {}
-    open_: set[int] = set()
-
-    def size(obj: Any) -> int:
-        if not isinstance(obj, dict | list):
-            return 1
-        key = id(obj)
-        if key in sizes:
-            return sizes[key]
-        if key in open_:
-            raise ConfigError(f"{source} refers to itself (a YAML alias inside its own anchor); "
-                              "write the values out instead.")
-        open_.add(key)
-        items = obj.values() if isinstance(obj, dict) else obj
-        total = 1
-        for item in items:
-            total += size(item)
-            if total > MAX_CONFIG_VALUES:
-                raise ConfigError(
-                    f"{source} expands to over {MAX_CONFIG_VALUES:,} values (YAML anchors and "
-                    "aliases nested in each other); a config needs a few hundred: write the values "
-                    "out, with fewer aliases.")
-        open_.discard(key)
-        sizes[key] = total
-        return total
-
-    size(data)
-
-
-def _split_key(key: str) -> list[str]:
-    parts = key.strip().split(".")
-    if not key.strip() or any(not p for p in parts):
-        raise ConfigError(f"--set key {key!r} is not a dotted key; write e.g. ppo.learning_rate=1e-4.")
-    if parts[0] == "extractors":
-        # extractors.<name>.<option>: extractor names may contain dots (timm/...)
-        if len(parts) < 3:
-            raise ConfigError(
-                f"--set key {key!r} needs an extractor and an option: extractors.<name>.<option>=VALUE."
-            )
-        return ["extractors", ".".join(parts[1:-1]), parts[-1]]
-    return parts
-
-
-def parse_sets(items: Sequence[str]) -> dict[str, Any]:
-    """``["ppo.n_steps=256", "env.config.duration=20"]`` -> a nested dict."""
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(
-                f"--set {item!r} has no '='; write KEY=VALUE, e.g. --set ppo.learning_rate=1e-4."
-            )
-        key, _, raw = item.partition("=")
-        set_dotted(out, _split_key(key), parse_value(raw))
-    return out
-
-
-def set_dotted(d: dict[str, Any], parts: Sequence[str], value: Any) -> None:
-    cur = d
-    for p in parts[:-1]:
-        nxt = cur.get(p)
-        if not isinstance(nxt, dict):
-            nxt = cur[p] = {}
-        cur = nxt
-    cur[parts[-1]] = value
-
-
-def deep_merge(base: Mapping[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
-    """``update`` over ``base``; nested mappings merge, everything else replaces."""
-    out = copy.deepcopy(dict(base))
-    for k, v in update.items():
-        if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = deep_merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
-def normalise_overrides(overrides: Mapping[str, Any] | None) -> dict[str, Any]:
-    """Python overrides as nested dicts; dotted keys (``{"ppo.n_steps": 64}``) are split."""
-    out: dict[str, Any] = {}
-    for key, value in (overrides or {}).items():
-        if isinstance(value, Mapping):
-            value = normalise_overrides(value) if "." not in key else dict(value)
-        if "." in key:
-            nested: dict[str, Any] = {}
-            set_dotted(nested, _split_key(key), value)
-            out = deep_merge(out, nested)
-        else:
-            out = deep_merge(out, {key: value})
-    return out
-
-
-def load_file(path: str | os.PathLike) -> dict[str, Any]:
-    """A TOML (``.toml``) or YAML (``.yaml``/``.yml``) config file as a dict."""
-    p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"config file {str(p)!r} does not exist or is not a file.")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"config file {str(p)!r} cannot be read: {exc.strerror}.") from None
-    except UnicodeDecodeError as exc:
-        line = p.read_bytes()[: exc.start].count(b"\n") + 1
-        raise ConfigError(
-            f"config file {str(p)!r} is not UTF-8 text (byte 0x{exc.object[exc.start]:02x} on line "
-            f"{line}); save it as UTF-8."
-        ) from None
-    suffix = p.suffix.lower()
-    try:
-        if suffix == ".toml":
-            data = tomllib.loads(text)
-        elif suffix in (".yaml", ".yml"):
-            data = yaml.safe_load(text)
-        else:
-            try:
-                data = tomllib.loads(text)
-            except tomllib.TOMLDecodeError:
-                data = yaml.safe_load(text)
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        first = first_line(exc) or type(exc).__name__
-        mark = getattr(exc, "problem_mark", None)
-        if mark is not None:  # YAML: say what and where, as TOML's message does
-            first = f"{getattr(exc, 'problem', None) or first} (at line {mark.line + 1}, column {mark.column + 1})"
-        raise ConfigError(f"config file {str(p)!r} is not valid {suffix.lstrip('.') or 'TOML/YAML'}: {first}") from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"config file {str(p)!r} must hold a table of sections, got {type(data).__name__}.")
-    check_expanded_size(data, f"config file {str(p)!r}")
-    return data
-
-
-def load_files(paths: Sequence[str | os.PathLike]) -> dict[str, Any]:
-    """Config files merged in the order given (``--config base.toml --config fast.toml``).
-
-    A later file's keys replace an earlier one's; tables merge key by key, as ``--set``
-    merges over a file. Each file is checked as it is merged, so an error names it.
-    """
-    data: dict[str, Any] = {}
-    for path in paths:
-        data = deep_merge(data, load_file(path))
-        Config.from_dict(data, source=f"config file {str(path)!r}")
-    return data
-
-
-# -- type and range checks ---------------------------------------------------
-
-
-def _type_name(v: Any) -> str:
-    return "null" if v is None else type(v).__name__
-
-
-def _as_int(key: str, v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        if isinstance(v, float) and v.is_integer() and abs(v) < 2**53:
-            return int(v)
-        raise ConfigError(f"{key} must be an integer, got {v!r} ({_type_name(v)}).")
-    return v
-
-
-def _as_float(key: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(f"{key} must be a number, got {v!r} ({_type_name(v)}).")
-    f = float(v)
-    if not math.isfinite(f):
-        raise ConfigError(f"{key} must be finite, got {v!r}.")
-    return f
-
-
-def _as_bool(key: str, v: Any) -> bool:
-    if not isinstance(v, bool):
-        raise ConfigError(f"{key} must be true or false, got {v!r} ({_type_name(v)}).")
-    return v
-
-
-def _as_str(key: str, v: Any) -> str:
-    if not isinstance(v, str) or not v:
-        raise ConfigError(f"{key} must be a non-empty string, got {v!r} ({_type_name(v)}).")
-    return v
-
-
-def _as_int_list(key: str, v: Any, *, allow_empty: bool = True) -> list[int]:
-    if isinstance(v, int) and not isinstance(v, bool):
-        v = [v]
-    if not isinstance(v, (list, tuple)):
-        raise ConfigError(f"{key} must be a list of integers such as [64, 64], got {v!r}.")
-    out = [_as_int(f"{key}[{i}]", x) for i, x in enumerate(v)]
-    if not allow_empty and not out:
-        raise ConfigError(f"{key} must not be empty.")
-    if any(x < 1 for x in out):
-        raise ConfigError(f"{key} must hold positive layer sizes, got {v!r}.")
-    return out
-
-
-def _as_dict(key: str, v: Any) -> dict[str, Any]:
-    if not isinstance(v, Mapping):
-        raise ConfigError(f"{key} must be a table of keys, got {v!r} ({_type_name(v)}).")
-    return dict(v)
-
-
-def _as_str_list(key: str, v: Any) -> list[str]:
-    if isinstance(v, str):
-        v = [v]
-    if not isinstance(v, (list, tuple)) or not all(isinstance(x, str) and x for x in v):
-        raise ConfigError(f"{key} must be a list of extractor names, got {v!r}.")
-    return list(v)
-
-
-def _opt(conv):
-    def inner(key: str, v: Any):
-        return None if v is None else conv(key, v)
-
-    return inner
-
-
-def _check(cond: bool, key: str, rule: str, v: Any) -> None:
-    if not cond:
-        raise ConfigError(f"{key} must be {rule}, got {v!r}.")
-
-
-def check_device(device: str, what: str = "ppo.device") -> None:
-    """Refuse a CUDA device this machine does not have (SB3 would train on the CPU silently).
-
-    Called where the trial runs and at planning for local runs; not in :meth:`Config.from_dict`,
-    so a trial trained on a GPU can still be read and evaluated on a CPU machine.
-    """
-    if device in (None, "auto"):
-        return
-    import torch
-
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError, TypeError):
-        raise ConfigError(f"{what} must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}.") from None
-    if dev.type == "cuda":
-        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
-        if count == 0:
-            raise ConfigError(
-                f"{what}={device!r} but torch sees no CUDA GPU on this machine (SB3 would train on "
-                "the CPU and record 'cuda'); use 'auto' or 'cpu'."
-            )
-        if dev.index is not None and dev.index >= count:
-            raise ConfigError(f"{what}={device!r} but this machine has {count} CUDA GPU(s) (cuda:0..{count - 1}).")
-    elif dev.type not in ("cpu", "cuda", "mps"):
-        raise ConfigError(f"{what} must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {device!r}.")
-
-
-def _device(key: str, v: Any) -> str:
-    v = _as_str(key, v)
-    if v == "auto":
-        return v
-    import torch
-
-    try:
-        torch.device(v)
-    except (RuntimeError, ValueError):
-        raise ConfigError(f"{key} must be 'auto', 'cpu', 'cuda' or 'cuda:N', got {v!r}.") from None
-    return v
-
-
-#: converters by the annotation of a field (``X | None``: ``None`` or an X), or by its ``kind``
-_BY_TYPE: dict[str, Any] = {
-    "int": _as_int, "float": _as_float, "bool": _as_bool, "str": _as_str, "list[int]": _as_int_list,
-    "list[str]": _as_str_list, "dict[str,Any]": _as_dict, "device": _device,
-}
-
-
-def _converter(f: dataclasses.Field) -> Any:
-    kind = f.metadata.get("kind") or str(f.type).replace(" ", "")
-    if kind.endswith("|None"):
-        return _opt(_BY_TYPE[kind[: -len("|None")]])
-    return _BY_TYPE[kind]
+# -- range checks ------------------------------------------------------------
 
 
 #: section -> key -> converter, derived from the dataclasses (one schema)
 _CONVERTERS: dict[str, dict[str, Any]] = {
-    name: {f.name: _converter(f) for f in dataclasses.fields(klass)} for name, klass in SECTIONS.items()
+    name: {f.name: converter(f) for f in dataclasses.fields(klass)} for name, klass in SECTIONS.items()
 }
 
 
@@ -530,10 +241,10 @@ def _check_ranges(c: Config) -> None:
             v = getattr(section, f.name)
             if rule is not None and (v is not None or not str(f.type).replace(" ", "").endswith("|None")):
                 check, text, label = rule
-                _check(bool(check(v)), label or f"{name}.{f.name}", text, v)
+                require(bool(check(v)), label or f"{name}.{f.name}", text, v)
     p, t, s = c.ppo, c.train, c.study
     if p.normalize_advantage:
-        _check(
+        require(
             p.batch_size >= 2, "ppo.batch_size", ">= 2 when ppo.normalize_advantage is true (SB3)",
             p.batch_size,
         )
@@ -548,8 +259,8 @@ def _check_ranges(c: Config) -> None:
 
 def check_trial_seed(seed: int) -> int:
     """A trial seed in ``[0, 999]`` (training env seeds are ``1000 * seed + i``)."""
-    seed = _as_int("seed (--seed)", seed)
-    _check(0 <= seed <= MAX_TRIAL_SEED, "seed (--seed)", f"in [0, {MAX_TRIAL_SEED}]", seed)
+    seed = as_int("seed (--seed)", seed)
+    require(0 <= seed <= MAX_TRIAL_SEED, "seed (--seed)", f"in [0, {MAX_TRIAL_SEED}]", seed)
     return seed
 
 
@@ -664,7 +375,7 @@ def _extractor_options(prefix: str, raw: dict[str, Any]) -> dict[str, Any]:
     conv = _CONVERTERS["extractor"]
     for k, v in raw.items():
         if k == "options":
-            out.update(_as_dict(f"{prefix}.options", v))
+            out.update(as_dict(f"{prefix}.options", v))
         elif k in _EXTRACTOR_CORE:
             out[k] = conv[k](f"{prefix}.{k}", v)
         else:
@@ -737,6 +448,19 @@ def load_config(
                 set_dotted(nested, key.split("."), value)
         data = deep_merge(data, nested)
     return Config.from_dict(data, source="options")
+
+
+def load_files(paths: Sequence[str | os.PathLike]) -> dict[str, Any]:
+    """Config files merged in the order given (``--config base.toml --config fast.toml``).
+
+    A later file's keys replace an earlier one's; tables merge key by key, as ``--set``
+    merges over a file. Each file is checked as it is merged, so an error names it.
+    """
+    data: dict[str, Any] = {}
+    for path in paths:
+        data = deep_merge(data, load_file(path))
+        Config.from_dict(data, source=f"config file {str(path)!r}")
+    return data
 
 
 def resolve_rollout(config: Config) -> tuple[Config, list[str]]:

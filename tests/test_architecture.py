@@ -34,7 +34,8 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     # the contract kit, and what it measures on a network: the signal check and learning diagnostics
     ("api", ("drivefx_core", "drivefx_core.testing", "drivefx_core.contract_targets",
              "drivefx_core.signalcheck", "drivefx_core.diagnostics")),
-    ("io", ("drivefx_core.config", "drivefx_core.provenance", "drivefx_core.studylock")),
+    ("io", ("drivefx_core.config", "drivefx_core.config_sources", "drivefx_core.config_values",
+            "drivefx_core.provenance", "drivefx_core.studylock")),
     # the trial folder (names, checks, TrialFolder) sits with the evaluation: its checks read
     # evaluation records, and the untrained baseline writes through it
     ("evaluation", ("drivefx_core.evaluation", "drivefx_core.trialfolder", "drivefx_core.trialfolder.*",
