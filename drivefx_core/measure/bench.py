@@ -1,8 +1,11 @@
 """Measured cost of extractors and scenarios: the engine of ``drivefx bench``.
 
-One job, over 500 lines: each section is one of the measurements ``drivefx bench`` reports
+One job: the measurements ``drivefx bench`` reports. Each section is one of them
 (extractor cost, peak memory in a worker subprocess, env steps/s, end-to-end PPO), and they
-share the machine record, the worker protocol and the partial-results dict a stopped bench prints.
+share the machine record, the worker protocol and the partial-results dict a stopped bench
+prints. Callers rely on the one namespace too: ``benchmarks/ratio_helpers.py`` swaps this
+module's ``make_vec_env`` under :func:`ppo_throughput`, and tests replace its measurements
+under :func:`run_bench`.
 
 Everything here measures; nothing is estimated. Timings use
 ``time.perf_counter`` around the work, with ``torch.cuda.synchronize`` before
@@ -455,9 +458,6 @@ def ppo_throughput(
     }
 
 
-# -- the memory worker ---------------------------------------------------------
-
-
 # -- what `drivefx bench` measures ------------------------------------------------------
 
 
@@ -544,6 +544,9 @@ def run_bench(
                                      speed=speeds[name])
             )
     return result
+
+
+# -- worker subprocesses ------------------------------------------------------------------
 
 
 class WorkerFailed(RuntimeError):
