@@ -10,6 +10,14 @@ trial has, including those trained before drivefx recorded diagnostics.
 
 Per arm, each number is the mean over its finished seeds of that seed's value
 at the first update and at the end (the mean of its last :data:`TAIL` updates).
+
+:func:`learning_flags` names the seeds whose files show a network that could not
+learn, whatever its score: a value function that never explained anything
+(explained variance at most :data:`FLAT_EXPLAINED_VARIANCE` in every update after
+the first :data:`WARMUP_UPDATES`; the committed study's from-scratch BatchNorm arms
+under ``freeze``, issue #24), or a first layer that gets no gradient (below the
+signal check's threshold in at least half of those updates: ResNet-18 after its
+first update under frozen statistics).
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core.report.data import StudyData, read_csv_rows
+from drivefx_core.signalcheck import MIN_GRADIENT_RATIO
 from drivefx_core.trialfolder import DIAGNOSTICS_FILE, PROGRESS_FILE
 
 #: updates averaged for an arm's "end" value
@@ -41,6 +50,10 @@ PPO_COLUMNS: tuple[tuple[str, str], ...] = (
     ("train/std", "action std"),
 )
 FIGURE = "diagnostics.png"
+#: updates left out of the flags: a value function starts at 0 and takes a few updates
+WARMUP_UPDATES = 10
+#: explained variance at or below this in every later update: the value function learned nothing
+FLAT_EXPLAINED_VARIANCE = 0.01
 
 
 def _float(x: Any) -> float | None:
@@ -72,6 +85,21 @@ def _mean(values: Sequence[float | None]) -> float | None:
     return sum(vals) / len(vals) if vals else None
 
 
+def learning_flags(ppo: Sequence[Mapping[str, str]], diag: Sequence[Mapping[str, str]]) -> list[str]:
+    """What one trial's files say it could not learn (module docstring); empty: nothing flagged."""
+    flags = []
+    ev = [v for _, v in _series(ppo, "train/explained_variance", "time/total_timesteps")][WARMUP_UPDATES:]
+    if ev and max(ev) <= FLAT_EXPLAINED_VARIANCE:
+        flags.append(f"value function explained nothing (explained variance <= {FLAT_EXPLAINED_VARIANCE:g} "
+                     f"in all {len(ev)} updates after the first {WARMUP_UPDATES})")
+    grad = [v for _, v in _series(diag, "grad_ratio_first", "timesteps")][1:]
+    dead = sum(1 for v in grad if v < MIN_GRADIENT_RATIO)
+    if grad and 2 * dead >= len(grad):
+        flags.append(f"first layer got no gradient (grad/weight < {MIN_GRADIENT_RATIO:g} in {dead} of "
+                     f"{len(grad)} updates after the first)")
+    return flags
+
+
 def diagnostics_record(data: StudyData) -> dict[str, Any]:
     """Per arm: the step-0 signal check, and first/end values of every diagnostic (module docstring)."""
     arms: list[dict[str, Any]] = []
@@ -81,10 +109,13 @@ def diagnostics_record(data: StudyData) -> dict[str, Any]:
         signals = [t.status.get("signal") for t in done if isinstance(t.status.get("signal"), dict)]
         per_seed: dict[str, dict[str, list[float | None]]] = {}
         curves: dict[str, list[list[tuple[float, float]]]] = {}
+        flags: dict[str, list[str]] = {}
         for t in done:
             diag = read_csv_rows(Path(t.folder) / DIAGNOSTICS_FILE)
             ppo = read_csv_rows(Path(t.folder) / PROGRESS_FILE)
             recorded = recorded or bool(diag)
+            if found := learning_flags(ppo, diag):
+                flags[str(t.seed)] = found
             for column, _ in DIAG_COLUMNS:
                 s = _series(diag, column, "timesteps")
                 first, end = _first_end(s)
@@ -112,6 +143,7 @@ def diagnostics_record(data: StudyData) -> dict[str, Any]:
             },
             "values": {c: {"first": _mean(v["first"]), "end": _mean(v["end"])} for c, v in per_seed.items()},
             "curves": curves,
+            "flags": flags,
         })
     return {"recorded": recorded, "tail": TAIL, "arms": arms}
 
@@ -193,10 +225,26 @@ def diagnostics_blocks(rec: Mapping[str, Any] | None) -> list[tuple[Any, ...]]:
     else:
         b.append(("p", "These trials predate drivefx's per-update diagnostics (diagnostics.csv): only "
                        "the signal check's and SB3's numbers are shown; a rerun records them."))
+    flagged = [(a["label"], a.get("flags") or {}) for a in rec["arms"] if a.get("flags")]
+    if flagged:
+        b.append(("p", "Seeds whose files show a network that could not learn, whatever its score:"))
+        items = []
+        for label, by_seed in flagged:
+            # seeds with the same flags are named together
+            groups: dict[tuple[str, ...], list[str]] = {}
+            for seed, found in by_seed.items():
+                groups.setdefault(tuple(found), []).append(seed)
+            for found, seeds in groups.items():
+                items.append(f"`{label}` seed{'s' if len(seeds) > 1 else ''} {', '.join(seeds)}: "
+                             f"{'; '.join(found)}")
+        b.append(("list", items))
+    else:
+        b.append(("p", "No seed's files show a value function that learned nothing or a first layer "
+                       "without gradient."))
     if rec.get("figure"):
         b.append(("img", rec["figure"], "Learning diagnostics per update"))
     return b
 
 
-__all__ = ["DIAG_COLUMNS", "PPO_COLUMNS", "TAIL", "diagnostics_blocks", "diagnostics_figure",
-           "diagnostics_record"]
+__all__ = ["DIAG_COLUMNS", "FLAT_EXPLAINED_VARIANCE", "PPO_COLUMNS", "TAIL", "WARMUP_UPDATES",
+           "diagnostics_blocks", "diagnostics_figure", "diagnostics_record", "learning_flags"]

@@ -1,0 +1,49 @@
+#!/usr/bin/env bash
+# The correction of the committed study (issue #24, docs/results.md "Erratum"): the two
+# arms whose network the new BatchNorm default changes (mobilenet_v3_small and resnet18,
+# from scratch; norm=auto is group for them) rerun at the committed protocol
+# (configs/paper-cpu.toml), seeds 0..4, with the speed options the committed study
+# recorded for them pinned, from a checkout pinned at one commit.
+#
+#   git worktree add --detach /work/pin9 <commit>
+#   PIN=/work/pin9 STUDY=/work/studies/paper-cpu-fix \
+#     REUSE=/work/studies/bn-group-mobilenet_v3_small bash benchmarks/run_study_fix.sh
+#
+# REUSE: study folders whose finished trials have the same fingerprint (the BatchNorm
+# ablation's group arm is exactly this arm): they are copied in, and compare skips them
+# because their fingerprint and checksums match (anything else would be rerun).
+# Rerun the same command after an interruption: finished trials are skipped, the others
+# resume from their last checkpoint. Each sitting's wall time goes to $STUDY.sittings.csv.
+set -uo pipefail
+PIN=${PIN:?PIN: the pinned checkout}
+STUDY=${STUDY:?STUDY: the study folder}
+REUSE=${REUSE:-}
+JOBS=${JOBS:-2}
+PY=${PY:-/work/main/.venv/bin/python}
+for src in $REUSE; do
+  for trial in "$src"/*/seed_*; do
+    [ -f "$trial/evaluation.json" ] && [ -f "$trial/model.zip" ] || continue  # finished only
+    dest="$STUDY/$(basename "$(dirname "$trial")")/$(basename "$trial")"
+    [ -e "$dest" ] || { mkdir -p "$(dirname "$dest")"; cp -a "$trial" "$dest"; echo "reused $trial"; }
+  done
+done
+commit=$(git -C "$PIN" rev-parse HEAD)
+log="$STUDY.sittings.csv"
+mkdir -p "$STUDY"
+[ -f "$log" ] || echo "start,last_seen,wall_s,exit,commit" > "$log"
+start=$(date -u +%FT%TZ); t0=$(date +%s)
+beat() {
+  local rc=$1
+  grep -v "^$start," "$log" > "$log.tmp"; mv "$log.tmp" "$log"
+  echo "$start,$(date -u +%FT%TZ),$(( $(date +%s) - t0 )),$rc,$commit" >> "$log"
+}
+( while sleep 30; do beat running; done ) & beater=$!
+cd "$PIN" && SDL_VIDEODRIVER=offscreen PYTHONPATH="$PIN" "$PY" -m drivefx_core.cli.main compare \
+  mobilenet_v3_small resnet18 --config configs/paper-cpu.toml --seeds 5 --out "$STUDY" --jobs "$JOBS" \
+  --set extractors.mobilenet_v3_small.precision=fp32 --set extractor.precision=bf16 \
+  --set extractor.channels_last=true --set extractor.fused_adam=true \
+  --no-progress --no-report
+rc=$?
+kill $beater 2>/dev/null
+beat $rc
+exit $rc
