@@ -1,6 +1,11 @@
 """The signal check's numbers for every registered extractor (docs/extractors.md, "The signal check").
 
-    python benchmarks/signal_table.py --norm calibrate --norm freeze --out benchmarks/results/signal_table
+    python benchmarks/signal_table.py --norm auto --norm calibrate --norm freeze --norm train \
+        --out benchmarks/results/signal_table
+
+``auto`` is drivefx's default (``group`` from scratch, as every built-in arm here is):
+the compact table docs/extractors.md shows gives its numbers, and whether each other
+mode passes.
 
 Frames: 64 of the ``paper`` scenario at the committed protocol's 64x64, 2.0 px/m
 (``--size 150 --scaling 2.5`` for the paper's own frames); each extractor is built as
@@ -44,10 +49,10 @@ def main() -> None:
     calib = scenario_frames("paper", env, 64, 1)
     rows = []
     for name in args.only or get_registry().names():
-        for norm in args.norm or ["calibrate"]:
+        for norm in args.norm or ["auto"]:
             t0 = time.perf_counter()
             r = measure_signal(name, frames, {"norm": norm}, calibration_frames=calib)
-            rows.append({**r.to_dict(), "seconds": round(time.perf_counter() - t0, 2)})
+            rows.append({**r.to_dict(), "requested_norm": norm, "seconds": round(time.perf_counter() - t0, 2)})
             print(f"{name:32s} {norm:9s} spread act {r.spread_acting:9.3g} learn {r.spread_learning:9.3g} "
                   f"grad min {r.min_gradient_ratio:9.3g} ({r.min_gradient_layer}) first "
                   f"{r.first_layer_gradient_ratio:9.3g} {'ok' if r.passed() else 'FAIL'}", flush=True)
@@ -68,22 +73,24 @@ def markdown(rows: list[dict]) -> str:
              "min gradient/weight (layer) | first layer | passes |",
              "|---|---|---:|---:|---:|---|---:|---|"]
     for r in rows:
-        lines.append(f"| {r['extractor']} | {r['norm']} | {r['spread_acting']:.3g} | {r['spread_learning']:.3g} | "
+        norm = r["norm"] if r.get("requested_norm", r["norm"]) == r["norm"] else f"{r['requested_norm']} ({r['norm']})"
+        lines.append(f"| {r['extractor']} | {norm} | {r['spread_acting']:.3g} | {r['spread_learning']:.3g} | "
                      f"{r['feature_scale']:.2g} | {r['min_gradient_ratio']:.2g} ({r['min_gradient_layer']}) | "
                      f"{r['first_layer_gradient_ratio']:.2g} | {'yes' if r['passed'] else '**no**'} |")
     return "\n".join(lines) + "\n"
 
 
 def compact(rows: list[dict]) -> str:
-    """One row per extractor: the default's numbers, and whether each other mode passes."""
+    """One row per extractor: the default's (``auto``) numbers, and whether each other mode passes."""
     by = {}
     for r in rows:
-        by.setdefault(r["extractor"], {})[r["norm"]] = r
-    modes = [m for m in ("freeze", "group", "train") if any(m in v for v in by.values())]
+        # measure_signal reports the concrete mode; the rows are keyed by the requested one
+        by.setdefault(r["extractor"], {})[r.get("requested_norm", r["norm"])] = r
+    modes = [m for m in ("calibrate", "freeze", "group", "train") if any(m in v for v in by.values())]
     lines = ["| extractor | spread | feature scale | min gradient/weight | " + " | ".join(modes) + " |",
              "|---|---:|---:|---:|" + "---|" * len(modes)]
     for name, m in by.items():
-        d = m.get("calibrate") or next(iter(m.values()))
+        d = m.get("auto") or next(iter(m.values()))
         cells = []
         for mode in modes:
             r = m.get(mode)
