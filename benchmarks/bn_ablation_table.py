@@ -2,7 +2,8 @@
 
 Reads the ablation's study folders (``benchmarks/run_bn_ablation.sh``: one per mode and
 extractor) and, for ``freeze``, the committed study's own arm restricted to the same
-seeds, and prints per (extractor, mode): finished seeds, final survival and return
+seeds (for ``group`` without its own folder: the correction study's arm,
+``benchmarks/run_study_fix.sh``, which is the same trials), and prints per (extractor, mode): finished seeds, final survival and return
 (mean over seeds of each seed's 10 races, with a 95% stratified-bootstrap CI over seeds,
 rliable as in every drivefx report), the step-0 signal check, and SB3's explained
 variance and approx KL over the last 10 updates. Unfinished trials are listed, never
@@ -48,6 +49,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--studies", default="/work/studies", help="folder of bn-<mode>-<extractor> studies")
     ap.add_argument("--committed", default="results/paper-cpu", help="the study whose arms are 'freeze'")
+    ap.add_argument("--fix", default="/work/studies/paper-cpu-fix",
+                    help="the correction study (group arms without a bn-group-<extractor> folder)")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per mode (0..K-1)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -61,6 +64,8 @@ def main() -> None:
         seeds = set(range(args.seeds if extractor == "mobilenet_v3_small" else 1))
         for mode in MODES:
             study = Path(args.committed) if mode == "freeze" else Path(args.studies) / f"bn-{mode}-{extractor}"
+            if mode == "group" and not (study / "study.json").is_file():
+                study = Path(args.fix)
             arm = _arm(study, extractor, seeds) if (study / "study.json").is_file() else None
             if arm is None:
                 rows.append({"extractor": extractor, "norm": mode, "seeds_done": [], "pending": sorted(seeds)})
