@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
-# The correction of the committed study (issue #24, docs/results.md "Erratum"): the two
-# arms whose network the new BatchNorm default changes (mobilenet_v3_small and resnet18,
-# from scratch; norm=auto is group for them) rerun at the committed protocol
-# (configs/paper-cpu.toml), seeds 0..4, with the speed options the committed study
-# recorded for them pinned, from a checkout pinned at one commit.
+# The correction of the committed study (issue #24, docs/results.md "Erratum"): every arm
+# of it rerun at the committed protocol (configs/paper-cpu.toml, its five arms), seeds
+# 0..4, with the speed options the committed study recorded pinned, from a checkout
+# pinned at one commit. The new BatchNorm default changes two arms' networks
+# (mobilenet_v3_small and resnet18 from scratch: norm=auto is group for them); the
+# other three have the fingerprints of their committed trials, so their rerun checks
+# that the committed numbers reproduce at this commit (and gives every arm the
+# per-update diagnostics, which the committed trials predate). The committed study's
+# trained models were not kept, so its trials cannot be copied in.
 #
 #   git worktree add --detach /work/pin9 <commit>
 #   PIN=/work/pin9 STUDY=/work/studies/paper-cpu-fix \
@@ -39,7 +43,7 @@ beat() {
 }
 ( while sleep 30; do beat running; done ) & beater=$!
 cd "$PIN" && SDL_VIDEODRIVER=offscreen PYTHONPATH="$PIN" "$PY" -m drivefx_core.cli.main compare \
-  mobilenet_v3_small resnet18 --config configs/paper-cpu.toml --seeds 5 --out "$STUDY" --jobs "$JOBS" \
+  --config configs/paper-cpu.toml --seeds 5 --out "$STUDY" --jobs "$JOBS" \
   --set extractors.mobilenet_v3_small.precision=fp32 --set extractor.precision=bf16 \
   --set extractor.channels_last=true --set extractor.fused_adam=true \
   --no-progress --no-report
