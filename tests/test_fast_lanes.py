@@ -65,7 +65,9 @@ def index_every_road(monkeypatch):
 
 @pytest.mark.parametrize("name", NAMES)
 def test_indexed_lookup_returns_stock_lane_for_every_query(name, index_every_road):
-    env = make_env(name, seed=3, config={"fast_lanes": True})
+    # backend="highway": fast_lanes' own look-up (the native backend's network, a subclass
+    # with native_sim's search, is checked on the same queries in test_native_sim_reset.py)
+    env = make_env(name, seed=3, config={"fast_lanes": True, "backend": "highway"})
     env.reset()
     network = env.unwrapped.road.network
     assert type(network) is IndexedRoadNetwork

@@ -28,7 +28,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import numpy as np
-from gymnasium import spaces
 
 from drivefx_core.errors import ConfigError, DrivefxError, did_you_mean
 from drivefx_core.scenarios.registry import get_scenario, steps_for
@@ -41,7 +40,11 @@ from drivefx_core.scenarios.rendering import (
 ensure_headless_video_driver()  # before highway_env imports pygame
 
 from highway_env import utils  # noqa: E402
+from highway_env.envs import racetrack_env  # noqa: E402
+from highway_env.envs.common import abstract as abstract_env  # noqa: E402
+from highway_env.envs.common.abstract import AbstractEnv  # noqa: E402
 from highway_env.envs.common.action import ContinuousAction, DiscreteMetaAction  # noqa: E402
+from highway_env.envs.common.observation import GrayscaleObservation  # noqa: E402
 from highway_env.envs.highway_env import HighwayEnvFast  # noqa: E402
 from highway_env.envs.intersection_env import IntersectionEnv  # noqa: E402
 from highway_env.envs.merge_env import MergeEnv  # noqa: E402
@@ -60,7 +63,13 @@ from drivefx_core.scenarios.fast_render import (  # noqa: E402
     fast_render_enabled,
     install_fast_rendering,
 )
-from drivefx_core.scenarios.native_sim import BACKEND_KEY, backend_of, install_native  # noqa: E402
+from drivefx_core.scenarios.native_sim import (  # noqa: E402
+    BACKEND_KEY,
+    backend_of,
+    install_native,
+    install_native_network,
+)
+from drivefx_core.scenarios.reset_cache import TrackCache, fresh_box, road_key  # noqa: E402
 
 #: The paper's reward constants, used for ``info["paper_reward"]`` in every
 #: scenario (the ``paper`` scenario reads them from its config instead).
@@ -239,6 +248,17 @@ def _check_values(scenario_name: str, config: Mapping[str, Any], action_types: t
         )
 
 
+def _space_of(kind: Any) -> Any:
+    """``kind.space()``; for stock ``GrayscaleObservation``/``ContinuousAction`` the same Box
+    from :func:`~drivefx_core.scenarios.reset_cache.fresh_box` (their ``space`` calls)."""
+    space = type(kind).space
+    if space is GrayscaleObservation.space:
+        return fresh_box(0, 255, tuple(kind.shape), np.uint8)
+    if space is ContinuousAction.space:
+        return fresh_box(-1.0, 1.0, (kind.size,), np.float32)
+    return kind.space()
+
+
 class DrivefxEnvMixin:
     """Behaviour shared by every drivefx scenario env (put it first in the bases)."""
 
@@ -284,13 +304,25 @@ class DrivefxEnvMixin:
 
     # ----------------------------------------------------------------- spaces
     def define_spaces(self) -> None:
-        super().define_spaces()  # type: ignore[misc]
+        if type(self)._base_define_spaces() is AbstractEnv.define_spaces:
+            # AbstractEnv.define_spaces, with the spaces of the stock types from fresh_box
+            # (equal new Boxes, unseeded, as the stock calls make them; reset_cache.py)
+            self.observation_type = abstract_env.observation_factory(self, self.config["observation"])
+            self.action_type = abstract_env.action_factory(self, self.config["action"])
+            self.observation_space = _space_of(self.observation_type)
+            self.action_space = _space_of(self.action_type)
+        else:
+            super().define_spaces()  # type: ignore[misc]
         if fast_render_enabled(self.config):  # a new viewer comes with every call
             install_fast_rendering(self)
         w, h = self.observation_type.observation_shape
-        self.observation_space = spaces.Box(
-            low=0, high=255, shape=(self.observation_type.shape[0], h, w), dtype=np.uint8
-        )
+        self.observation_space = fresh_box(0, 255, (int(self.observation_type.shape[0]), int(h), int(w)),
+                                           np.uint8)
+
+    @classmethod
+    def _base_define_spaces(cls) -> Any:
+        """The ``define_spaces`` function this class's stock base would run."""
+        return getattr(super(), "define_spaces", None)
 
     @property
     def max_episode_steps(self) -> int:
@@ -486,10 +518,46 @@ class PaperEnv(DrivefxEnvMixin, ConnectedLaneRacetrackEnv):
     def _paper_weights(self) -> Mapping[str, float]:
         return {key: float(self.config[key]) for key in PAPER_REWARD}
 
+    #: module globals racetrack's ``_make_road`` builds the network with (reset_cache.road_key)
+    _ROAD_GLOBALS = ("RoadNetwork", "StraightLane", "CircularLane", "LineType", "np")
+    #: this env's racetrack network, reused by the next reset when unchanged (reset_cache.py)
+    _track: TrackCache | None = None
+
     def _make_road(self) -> None:
-        super()._make_road()
-        if fast_lanes_enabled(self.config):  # before the vehicles: each new vehicle's lane
-            install_fast_lanes(self.road)  # look-up is then the indexed one (same answers)
+        """racetrack's road; its network (fixed lanes, no random draw) reused across resets.
+
+        The network is built by stock code at the first reset and whenever
+        :class:`~drivefx_core.scenarios.reset_cache.TrackCache` refuses the kept one
+        (another builder, patched lane classes, other ``fast_lanes``/``backend``
+        settings, or contents edited since). The ``Road`` is new at every reset, made
+        with stock's arguments, so its RNG, vehicles and settings are this reset's.
+        """
+        fast = fast_lanes_enabled(self.config)
+        native = fast and backend_of(self.config) == "native" and not self.config["show_trajectories"]
+        builder = super()._make_road
+        key = road_key(getattr(builder, "__func__", builder), racetrack_env, self._ROAD_GLOBALS,
+                       fast, native)
+        if self._track is None:
+            self._track = TrackCache()
+        found = self._track.get(key)
+        if found is not None:
+            network, self.lane = found
+            # racetrack_env's own Road call, with this reset's RNG and settings
+            self.road = racetrack_env.Road(
+                network=network,
+                np_random=self.np_random,
+                record_history=self.config["show_trajectories"],
+                neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"],
+            )
+        else:
+            builder()
+            if fast:  # before the vehicles: each new vehicle's lane look-up is then the
+                install_fast_lanes(self.road)  # indexed one (same answers)
+            if native:  # and the native one (native_sim: the same answers again)
+                install_native_network(self.road.network)
+            self._track.put(key, self.road.network, self.lane)
+        if fast:
+            install_fast_lanes(self.road)  # the new Road's class (the network is indexed already)
 
     def _rewards(self, action: Any) -> dict[str, float]:
         """racetrack's terms, with |steering| of the clipped action."""

@@ -338,7 +338,10 @@ class StaticRoad:
 
 def static_road_for(road: Any, lanes: list[AbstractLane] | None = None) -> StaticRoad:
     """The :class:`StaticRoad` of ``road``, memoised by geometry when the lanes allow it."""
-    lanes = _lanes(road) if lanes is None else lanes
+    return _static_road_by_geometry(_lanes(road) if lanes is None else lanes)
+
+
+def _static_road_by_geometry(lanes: list[AbstractLane]) -> StaticRoad:
     key = road_signature(lanes)
     if key is None:
         return StaticRoad(lanes)
@@ -353,6 +356,15 @@ def static_road_for(road: Any, lanes: list[AbstractLane] | None = None) -> Stati
     return static
 
 
+#: attribute of a RoadNetwork holding ``(lanes, StaticRoad)`` of the viewer that painted it
+_NETWORK_PAINTER = "_drivefx_static_road"
+
+
+def _same_lanes(cached: list | None, lanes: list) -> bool:
+    return (cached is not None and len(cached) == len(lanes)
+            and all(a is b for a, b in zip(cached, lanes, strict=True)))
+
+
 class FastEnvViewer(EnvViewer):
     """highway-env's ``EnvViewer`` drawing the static road from a :class:`StaticRoad`."""
 
@@ -365,14 +377,17 @@ class FastEnvViewer(EnvViewer):
             self.sim_surface.fill(self.sim_surface.GREY)
             return
         lanes = _lanes(road)
-        cached = self._static_lanes
-        if (
-            self._static_road is None
-            or cached is None
-            or len(cached) != len(lanes)
-            or any(a is not b for a, b in zip(cached, lanes, strict=True))
-        ):
-            self._static_road = static_road_for(road, lanes)
+        if not _same_lanes(self._static_lanes, lanes) or self._static_road is None:
+            # a network kept across resets (reset_cache.py) keeps its painter with it:
+            # the next reset's viewer skips road_signature
+            network = road.network
+            kept = getattr(network, "__dict__", {}).get(_NETWORK_PAINTER)
+            if kept is not None and _same_lanes(kept[0], lanes):
+                self._static_road = kept[1]
+            else:
+                self._static_road = static_road_for(road, lanes)
+                if hasattr(network, "__dict__"):
+                    network.__dict__[_NETWORK_PAINTER] = (lanes, self._static_road)
             self._static_lanes = lanes
         self._static_road.paint(self.sim_surface)
 

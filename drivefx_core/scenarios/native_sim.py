@@ -99,8 +99,10 @@ class _RoadCache:
         self.network = network
         self.geometry: dict[int, LaneGeometry] = {}
         self.lanes: list[tuple[tuple, LaneGeometry, tuple | None]] = []
+        #: the indexed network's lane list this cache was built from (None: a plain network)
+        self.index: list | None = None
         if isinstance(network, IndexedRoadNetwork):  # its lanes and boxes, in graph order
-            indexed = network._index()
+            indexed = self.index = network._index()
         else:
             indexed = [((_from, _to, _id), lane, lane_box(lane))
                        for _from, to_dict in network.graph.items()
@@ -184,8 +186,14 @@ class _RoadCache:
         # falls), and every lane that ties with the final best is evaluated: stock's argmin
         # and its first-index tie-break.
         first = self.position_of.get(hint, -1) if hint is not None else -1
-        if first < 0:
-            first = 0
+        if first < 0:  # no hint (a vehicle being placed): the lane whose box is nearest
+            first, nearest = 0, math.inf
+            for i, (_, _, (xmin, ymin, xmax, ymax)) in enumerate(lanes):
+                dx = xmin - px if px < xmin else (px - xmax if px > xmax else 0.0)
+                dy = ymin - py if py < ymin else (py - ymax if py > ymax else 0.0)
+                bound = dx * dx + dy * dy
+                if bound < nearest:
+                    first, nearest = i, bound
         best_i, best_d = first, distance_with_heading(lanes[first][1], px, py, h)
         if best_d != best_d:
             return RoadNetwork.get_closest_lane_index(self.network, position, heading)
@@ -452,6 +460,54 @@ class NativeRoadMixin:
                 vehicle.handle_collisions(other, dt)
 
 
+class NativeRoadNetwork(IndexedRoadNetwork):
+    """fast_lanes' ``IndexedRoadNetwork`` whose closest-lane look-up is the native one.
+
+    ``get_closest_lane_index`` is :meth:`_RoadCache.closest_lane_index` (stock's
+    argmin and tie-break, stock's float operations; the one every native vehicle
+    step uses), so vehicles placed at a reset find their lane natively too. The
+    cache is built at the first look-up and rebuilt whenever the index is (after
+    ``add_lane`` or ``invalidate``); the roads on this network share it.
+    """
+
+    _native: _RoadCache | None = None
+
+    def native_cache(self) -> _RoadCache:
+        """The :class:`_RoadCache` of the current lanes (rebuilt with the index)."""
+        index = self._index()
+        cache = self._native
+        if cache is None or cache.index is not index:
+            cache = self._native = _RoadCache(self)
+        return cache
+
+    def invalidate(self) -> None:
+        super().invalidate()
+        self._native = None
+
+    def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> Any:
+        return self.native_cache().closest_lane_index(position, heading)
+
+
+def install_native_network(network: Any) -> bool:
+    """Switch fast_lanes' ``IndexedRoadNetwork`` ``network`` to :class:`NativeRoadNetwork`.
+
+    Only an exact ``IndexedRoadNetwork`` whose lanes all have native geometry is
+    switched (its class, in place; the graph and lanes are not touched). Returns
+    whether ``network`` is native now.
+    """
+    if type(network) is NativeRoadNetwork:
+        return True
+    if type(network) is not IndexedRoadNetwork:
+        return False
+    try:
+        cache = _RoadCache(network)
+    except ValueError:
+        return False
+    network.__class__ = NativeRoadNetwork
+    network._native = cache
+    return True
+
+
 class NativeRoad(NativeRoadMixin, Road):
     """highway-env's ``Road`` with the native simulation."""
 
@@ -474,8 +530,12 @@ def install_native(road: Any) -> bool:
     """
     if road is None or type(road) not in NATIVE_ROADS or road.record_history:
         return False
+    network = road.network
     try:
-        cache = _RoadCache(road.network)
+        # a NativeRoadNetwork's cache is the one of its current lanes (kept across resets
+        # that reuse the network, rebuilt when its lanes change)
+        cache = (network.native_cache() if isinstance(network, NativeRoadNetwork)
+                 else _RoadCache(network))
     except ValueError:
         return False
     road._native = cache
