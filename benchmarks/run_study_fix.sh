@@ -18,6 +18,11 @@
 # because their fingerprint and checksums match (anything else would be rerun).
 # Rerun the same command after an interruption: finished trials are skipped, the others
 # resume from their last checkpoint. Each sitting's wall time goes to $STUDY.sittings.csv.
+# When every trial is done, the same command goes on to the robustness matrix (the
+# committed study's: every condition, 10 races a cell; finished cells are reused) and the
+# report with its media. Then, by hand, in the checkout:
+#   rm -rf results/paper-cpu && drivefx export $STUDY results/paper-cpu
+#   python benchmarks/results_page.py results/paper-cpu docs/results.md
 set -uo pipefail
 PIN=${PIN:?PIN: the pinned checkout}
 STUDY=${STUDY:?STUDY: the study folder}
@@ -48,6 +53,12 @@ cd "$PIN" && SDL_VIDEODRIVER=offscreen PYTHONPATH="$PIN" "$PY" -m drivefx_core.c
   --set extractor.channels_last=true --set extractor.fused_adam=true \
   --no-progress --no-report
 rc=$?
+if [ $rc -eq 0 ]; then
+  SDL_VIDEODRIVER=offscreen PYTHONPATH="$PIN" "$PY" -m drivefx_core.cli.main robustness "$STUDY" \
+    --jobs "$JOBS" --no-report && \
+  SDL_VIDEODRIVER=offscreen PYTHONPATH="$PIN" "$PY" -m drivefx_core.cli.main report "$STUDY" --media
+  rc=$?
+fi
 kill $beater 2>/dev/null
 beat $rc
 exit $rc
