@@ -434,7 +434,9 @@ class DrivefxEnvMixin:
         if type(at) is ContinuousAction and at.lateral and action is not None:
             values = np.asarray(action, dtype=float).ravel()
             if values.size:
-                return float(abs(np.clip(values[-1], -1.0, 1.0)))
+                # np.clip of a float64 scalar: the same comparisons (NaN and -0.0 kept)
+                v = float(values[-1])
+                return abs(v if -1.0 <= v <= 1.0 or v != v else (-1.0 if v < -1.0 else 1.0))
         return 0.0
 
     def _paper_weights(self) -> Mapping[str, float]:

@@ -475,21 +475,36 @@ def _blit_rotate(surf: Any, image: Any, key: tuple, pos: Any, angle: float) -> N
     surf.blit(rotated, (pos[0] - ox + min_x - move_x, pos[1] - oy - max_y + move_y))
 
 
-def _vehicle_sprite(v: Any, surface: Any, color: tuple, tires: bool) -> tuple[Any, tuple]:
-    """The unrotated surface stock ``VehicleGraphics.display`` builds for ``v``, memoised.
+def _tires(v: Any, surface: Any) -> tuple[Any, tuple, list]:
+    """Stock ``VehicleGraphics.display``'s tire surface (memoised) and the four tire positions."""
+    pix = surface.pix
+    tire_length, tire_width = 1, 0.3
+    length = v.LENGTH + 2 * tire_length
+    tire_positions = [
+        [pix(tire_length), pix(length / 2 - v.WIDTH / 2)],
+        [pix(tire_length), pix(length / 2 + v.WIDTH / 2)],
+        [pix(length - tire_length), pix(length / 2 - v.WIDTH / 2)],
+        [pix(length - tire_length), pix(length / 2 + v.WIDTH / 2)],
+    ]
+    tire_key = ("tire", surface.scaling)
+    tire_surface = _memo_get(tire_key)
+    if tire_surface is None:
+        tire_surface = pygame.Surface((pix(tire_length), pix(tire_length)), pygame.SRCALPHA)
+        tire_rect = (0, pix(tire_length / 2 - tire_width / 2), pix(tire_length), pix(tire_width))
+        pygame.draw.rect(tire_surface, VehicleGraphics.BLACK, tire_rect, 0)
+        _memo_put(tire_key, tire_surface)
+    return tire_surface, tire_key, tire_positions
 
-    It depends on the pixel sizes (``surface.pix`` of the vehicle's length and
-    width), the colour and, for vehicles stock draws tires on, the steering angle;
-    the memo key is exactly those inputs, so a hit returns the same pixels.
+
+def _vehicle_body(v: Any, surface: Any, color: tuple, tires: bool) -> Any:
+    """Stock ``VehicleGraphics.display``'s vehicle surface up to its steered tires.
+
+    The body and headlights, and with ``tires`` the two unsteered tires (angle 0);
+    stock's calls in stock's order.
     """
     pix = surface.pix
-    steering = v.action["steering"] if tires else None
-    key = ("vehicle", surface.scaling, v.LENGTH, v.WIDTH, color, tires, steering)
-    found = _memo_get(key)
-    if found is not None:
-        return found, key
     cls = VehicleGraphics
-    tire_length, tire_width = 1, 0.3
+    tire_length = 1
     headlight_length, headlight_width = 0.72, 0.6
     length = v.LENGTH + 2 * tire_length
     vehicle_surface = pygame.Surface((pix(length), pix(length)), flags=pygame.SRCALPHA)
@@ -511,24 +526,39 @@ def _vehicle_sprite(v: Any, surface: Any, color: tuple, tires: bool) -> tuple[An
     pygame.draw.rect(vehicle_surface, cls.lighten(color), rect_headlight_right, 0)
     pygame.draw.rect(vehicle_surface, cls.BLACK, rect, 1)
     if tires:
-        tire_positions = [
-            [pix(tire_length), pix(length / 2 - v.WIDTH / 2)],
-            [pix(tire_length), pix(length / 2 + v.WIDTH / 2)],
-            [pix(length - tire_length), pix(length / 2 - v.WIDTH / 2)],
-            [pix(length - tire_length), pix(length / 2 + v.WIDTH / 2)],
-        ]
-        tire_key = ("tire", surface.scaling)
-        tire_surface = _memo_get(tire_key)
-        if tire_surface is None:
-            tire_surface = pygame.Surface((pix(tire_length), pix(tire_length)), pygame.SRCALPHA)
-            tire_rect = (0, pix(tire_length / 2 - tire_width / 2), pix(tire_length),
-                         pix(tire_width))
-            pygame.draw.rect(tire_surface, cls.BLACK, tire_rect, 0)
-            _memo_put(tire_key, tire_surface)
-        for tire_position, tire_angle in zip(tire_positions, [0, 0, steering, steering],
-                                             strict=True):
+        tire_surface, tire_key, tire_positions = _tires(v, surface)
+        for tire_position in tire_positions[:2]:
+            _blit_rotate(vehicle_surface, tire_surface, tire_key, tire_position, np.rad2deg(-0))
+    return vehicle_surface
+
+
+def _vehicle_sprite(v: Any, surface: Any, color: tuple, tires: bool) -> tuple[Any, tuple]:
+    """The unrotated surface stock ``VehicleGraphics.display`` builds for ``v``, memoised.
+
+    It depends on the pixel sizes (``surface.pix`` of the vehicle's length and
+    width), the colour and, for vehicles stock draws tires on, the steering angle;
+    the memo key is exactly those inputs, so a hit returns the same pixels.
+    """
+    steering = v.action["steering"] if tires else None
+    key = ("vehicle", surface.scaling, v.LENGTH, v.WIDTH, color, tires, steering)
+    found = _memo_get(key)
+    if found is not None:
+        return found, key
+    if tires:
+        # stock draws the body, then tires at angles 0, 0, steering, steering: the surface
+        # after the first two depends on neither the steering nor the angle, so it is kept
+        # and copied (pixels and format), and only the steered tires are blitted on the copy
+        base_key = ("vehicle-base", surface.scaling, v.LENGTH, v.WIDTH, color)
+        base = _memo_get(base_key)
+        if base is None:
+            base = _memo_put(base_key, _vehicle_body(v, surface, color, tires=True))
+        vehicle_surface = base.copy()
+        tire_surface, tire_key, tire_positions = _tires(v, surface)
+        for tire_position in tire_positions[2:]:
             _blit_rotate(vehicle_surface, tire_surface, tire_key, tire_position,
-                         np.rad2deg(-tire_angle))
+                         np.rad2deg(-steering))
+    else:
+        vehicle_surface = _vehicle_body(v, surface, color, tires=False)
     return _memo_put(key, vehicle_surface), key
 
 
@@ -631,6 +661,23 @@ class FastGrayscaleObservation(GrayscaleObservation):
 
     #: ``(weights, k)`` of the last conversion: the weights object rarely changes
     _grey_k: tuple[Any, Any, Any] | None = None
+
+    def observe(self) -> np.ndarray:
+        """Stock ``observe``: a new stack array, the older frames moved up, the new one last.
+
+        ``np.roll(obs, -1, axis=0)`` then writing the last frame is, element for
+        element, the frames ``1..`` moved to ``0..`` and the new frame last (the rolled
+        first frame is overwritten); a new array of the same layout, as ``roll`` makes.
+        """
+        new_obs = self._render_to_grayscale()
+        obs = self.obs
+        if not isinstance(obs, np.ndarray) or obs.ndim != 3:  # not stock's buffer: stock code
+            return super().observe()
+        rolled = np.empty_like(obs)
+        rolled[:-1] = obs[1:]
+        rolled[-1, :, :] = new_obs
+        self.obs = rolled
+        return rolled
 
     def _render_to_grayscale(self) -> np.ndarray:
         weights = self.weights

@@ -226,6 +226,27 @@ class NativeRoadMixin:
     _native: _RoadCache
 
     # ------------------------------------------------------------ neighbours
+    #: while :meth:`act` runs (no position moves): each vehicle's position as floats, and
+    #: its lane coordinates per lane geometry, computed once (None outside ``act``)
+    _xy_memo: dict[int, tuple[float, float]] | None = None
+    _lc_memo: dict[tuple[int, int], tuple[float, float]] | None = None
+
+    def _local(self, g: LaneGeometry, v: Any) -> tuple[float, float]:
+        """``local_coordinates`` of ``v``'s position on lane ``g`` (memoised within act)."""
+        memo = self._lc_memo
+        if memo is None:
+            p = v.position
+            return local_coordinates(g, float(p[0]), float(p[1]))
+        key = (id(g), id(v))
+        found = memo.get(key)
+        if found is None:
+            xy = self._xy_memo.get(id(v))
+            if xy is None:  # not on the road (a caller's own vehicle): not memoised
+                p = v.position
+                return local_coordinates(g, float(p[0]), float(p[1]))
+            found = memo[key] = local_coordinates(g, *xy)
+        return found
+
     def neighbour_vehicles(self, vehicle: Any, lane_index: Any = None) -> tuple[Any, Any]:
         """Stock's ``(front, rear)`` neighbours of ``vehicle`` on ``lane_index``."""
         lane_index = lane_index or vehicle.lane_index
@@ -233,20 +254,31 @@ class NativeRoadMixin:
             return None, None
         cache = self._native
         searched = cache.search_lanes(lane_index, bool(self.neighbour_vehicles_connected_lanes))
-        pos = vehicle.position
-        s = local_coordinates(searched[0][0], float(pos[0]), float(pos[1]))[0]
+        s = self._local(searched[0][0], vehicle)[0]
         s_front = s_rear = None
         v_front = v_rear = None
+        xy, memo = self._xy_memo, self._lc_memo
         for v in self.vehicles + self.objects:
             if v is vehicle or isinstance(v, Landmark):
                 continue
-            p = v.position
-            px, py = float(p[0]), float(p[1])
+            found_xy = None if xy is None else xy.get(id(v))
+            if found_xy is not None:
+                px, py = found_xy
+            else:
+                p = v.position
+                px, py = float(p[0]), float(p[1])
             for g, offset, (x0, y0, x1, y1) in searched:
                 # outside fast_lanes' on_lane box: stock's on_lane is False (NaN is not outside)
                 if px < x0 or px > x1 or py < y0 or py > y1:
                     continue
-                s_v, lat_v = local_coordinates(g, px, py)
+                if memo is None or found_xy is None:
+                    s_v, lat_v = local_coordinates(g, px, py)
+                else:
+                    key = (id(g), id(v))
+                    found = memo.get(key)
+                    if found is None:
+                        found = memo[key] = local_coordinates(g, px, py)
+                    s_v, lat_v = found
                 if not on_lane(g, s_v, lat_v, margin=1):
                     continue
                 s_v += offset
@@ -262,9 +294,7 @@ class NativeRoadMixin:
     # ------------------------------------------------------------------- IDM
     def _lane_distance(self, ego: Any, other: Any) -> float:
         g = self._native.of(ego.lane)
-        po, pe = other.position, ego.position
-        return (local_coordinates(g, float(po[0]), float(po[1]))[0]
-                - local_coordinates(g, float(pe[0]), float(pe[1]))[0])
+        return self._local(g, other)[0] - self._local(g, ego)[0]
 
     def _acceleration(self, idm: Any, ego: Any, front: Any) -> float:
         """``IDMVehicle.acceleration(ego, front)`` with ``idm``'s parameters."""
@@ -297,8 +327,7 @@ class NativeRoadMixin:
 
     def _steering_control(self, v: Any, target_lane_index: Any) -> float:
         g = self._native.of(self.network.get_lane(target_lane_index))
-        pos = v.position
-        lon, lat = local_coordinates(g, float(pos[0]), float(pos[1]))
+        lon, lat = self._local(g, v)
         speed = v.speed
         lane_future_heading = heading_at(g, lon + speed * v.TAU_PURSUIT)
         lateral_speed_command = -v.KP_LATERAL * lat
@@ -368,8 +397,7 @@ class NativeRoadMixin:
             return
         # follow_road: lane.after_end(position) with the native longitudinal coordinate
         g = self._native.of(self.network.get_lane(v.target_lane_index))
-        pos = v.position
-        lon = local_coordinates(g, float(pos[0]), float(pos[1]))[0]
+        lon = self._local(g, v)[0]
         if lon > g.length - g.vehicle_length / 2:
             v.target_lane_index = self.network.next_lane(
                 v.target_lane_index, route=v.route, position=v.position,
@@ -423,13 +451,27 @@ class NativeRoadMixin:
 
     # ------------------------------------------------------------------ road
     def act(self) -> None:
-        """Decide the actions of each entity on the road (stock order)."""
-        for vehicle in self.vehicles:
-            kind = type(vehicle)
-            if kind is IDMVehicle:
-                self._idm_act(vehicle)
-            else:
-                vehicle.act()
+        """Decide the actions of each entity on the road (stock order).
+
+        No stock ``act`` of a ``Vehicle`` or ``IDMVehicle`` moves anything, so while
+        only those are on the road, positions are read once and lane coordinates
+        computed once per (lane, vehicle) (the same floats from the same calls).
+        """
+        vehicles = self.vehicles
+        frozen = all(type(v) is IDMVehicle or type(v) is Vehicle for v in vehicles)
+        if frozen:
+            self._xy_memo = {id(v): (float(v.position[0]), float(v.position[1]))
+                             for v in vehicles + self.objects}
+            self._lc_memo = {}
+        try:
+            for vehicle in vehicles:
+                kind = type(vehicle)
+                if kind is IDMVehicle:
+                    self._idm_act(vehicle)
+                else:
+                    vehicle.act()
+        finally:
+            self._xy_memo = self._lc_memo = None
 
     def step(self, dt: float) -> None:
         """Step the dynamics of each entity, then collisions, as ``Road.step``."""
