@@ -36,9 +36,12 @@ The package, one job a module (it was one module, ``trial.py``, until issue #26)
 * :mod:`~drivefx_core.trial.attempt`: one attempt in named steps (``_TrialRun``);
 * :mod:`~drivefx_core.trial.run`: :func:`run_trial`, which skips, repairs or runs.
 
-This ``__init__`` only re-exports: every name ``drivefx_core.trial`` had as one module
-stays importable from it (executors, the study, tests, benchmarks and Ray workers
-import from here), the trial file names of :mod:`drivefx_core.trialfolder` included.
+This ``__init__`` only re-exports: every public name ``drivefx_core.trial`` had as one
+module stays importable from it, with the same ``__all__`` (executors, the study, tests,
+benchmarks and Ray workers import from here), the trial file names it re-exported from
+:mod:`drivefx_core.trialfolder` included. No file records an import path of
+this package (a saved model names ``drivefx_core.extractor.DrivefxExtractor``; specs and
+results travel as plain data), so committed studies read as before.
 """
 
 from drivefx_core.errors import DrivefxError
