@@ -230,6 +230,13 @@ def test_native_network_lookup_is_stock_lookup():
     mismatches = [(p, h) for p, h in queries
                   if network.get_closest_lane_index(p, h) != RoadNetwork.get_closest_lane_index(network, p, h)]
     assert not mismatches, mismatches[:3]
+    # stepping vehicles search from their previous lane (any lane must give stock's answer)
+    cache, rng = network.native_cache(), np.random.default_rng(1)
+    hints = [index for index, _, _ in cache.lanes]
+    mismatches = [(p, h, hint) for p, h in queries for hint in [hints[rng.integers(len(hints))]]
+                  if cache.closest_lane_index(p, h, hint) != RoadNetwork.get_closest_lane_index(network, p, h)]
+    assert not mismatches, mismatches[:3]
+    assert len(cache.cells) > 10  # the grid of candidate lists was used
 
 
 def test_native_network_cache_follows_added_lanes():

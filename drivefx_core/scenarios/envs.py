@@ -63,6 +63,7 @@ from drivefx_core.scenarios.fast_render import (  # noqa: E402
     fast_render_enabled,
     install_fast_rendering,
 )
+from drivefx_core.scenarios.native_lanes import STRAIGHT, local_coordinates, on_lane  # noqa: E402
 from drivefx_core.scenarios.native_sim import (  # noqa: E402
     BACKEND_KEY,
     backend_of,
@@ -416,7 +417,7 @@ class DrivefxEnvMixin:
         return self._image(obs), float(reward), terminated, truncated, info
 
     def _off_road_ends(self) -> bool:
-        return bool(self.config.get("terminate_off_road", True) and not self.vehicle.on_road)
+        return bool(self.config.get("terminate_off_road", True) and not self._ego_on_road())
 
     def _is_terminated(self) -> bool:
         return bool(self.vehicle.crashed or self._off_road_ends() or self._has_arrived())
@@ -461,15 +462,43 @@ class DrivefxEnvMixin:
             return dict(terms)
         return self._compute_paper_terms(action)
 
+    def _ego_lane_coordinates(self) -> tuple[Any, Any, Any]:
+        """``(longitudinal, lateral, on_road)`` of the ego on its lane, as stock computes them.
+
+        ``lane.local_coordinates(position)`` and ``vehicle.on_road`` (``lane.on_lane``); on
+        a native road with the lane's native geometry, native_lanes' same float operations
+        (Python floats where stock returns them, numpy floats where stock's circular
+        lane does), else stock's calls.
+        """
+        vehicle = self.vehicle
+        lane = vehicle.lane
+        native = getattr(self.road, "_native", None)
+        g = None if native is None else native.geometry.get(id(lane))
+        if g is None or g.lane is not lane:
+            s, lateral = lane.local_coordinates(vehicle.position)
+            return s, lateral, vehicle.on_road
+        p = vehicle.position
+        s, lateral = local_coordinates(g, float(p[0]), float(p[1]))
+        if g.kind != STRAIGHT:  # stock CircularLane.local_coordinates returns numpy floats
+            s, lateral = np.float64(s), np.float64(lateral)
+        return s, lateral, on_lane(g, s, lateral)
+
+    def _ego_on_road(self) -> bool:
+        """``vehicle.on_road``, from this step's reward terms when they are computed already."""
+        memo = self._terms_memo
+        if memo:
+            return bool(memo[1]["on_road"])
+        return bool(self._ego_lane_coordinates()[2])
+
     def _compute_paper_terms(self, action: Any) -> dict[str, float]:
         vehicle = self.vehicle
-        _, lateral = vehicle.lane.local_coordinates(vehicle.position)
+        _, lateral, on_road = self._ego_lane_coordinates()
         cost = self._paper_weights()["lane_centering_cost"]
         return {
             "lane_centering": float(1.0 / (1.0 + cost * lateral**2)),
             "steering": self._steering(action),
             "collision": float(vehicle.crashed),
-            "on_road": float(vehicle.on_road),
+            "on_road": float(on_road),
         }
 
     def _paper_reward(self, action: Any) -> float:
@@ -495,7 +524,7 @@ class DrivefxEnvMixin:
     def _info(self, obs: Any, action: Any = None) -> dict:
         info = super()._info(obs, action)  # type: ignore[misc]
         info["crashed"] = bool(self.vehicle.crashed)
-        info["on_road"] = bool(self.vehicle.on_road)
+        info["on_road"] = self._ego_on_road()
         info["reward_terms"] = self._paper_terms(action)
         info["paper_reward"] = self._paper_reward(action)
         info["stock_reward"] = self._stock_reward(action)

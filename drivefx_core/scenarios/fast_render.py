@@ -180,6 +180,9 @@ class StaticRoad:
         # stripe ends drawn per frame differ from these by float rounding at most
         self.bbox_lo, self.bbox_hi = bbox_lo - 1e-6, bbox_hi + 1e-6
         self.striped_lanes = np.flatnonzero(np.isfinite(bbox_lo[:, 0]))
+        #: ``(lane, xmin, ymin, xmax, ymax)`` of the striped lanes, as floats, in lane order
+        self.boxes = [(int(i), *map(float, self.bbox_lo[i]), *map(float, self.bbox_hi[i]))
+                      for i in self.striped_lanes]
         self.line_lanes = sorted(self.line_sides)
         self.side_lane = np.asarray(side_lane, dtype=np.int64)
         self.side_kind = np.asarray(side_kind, dtype=np.int64)
@@ -235,19 +238,23 @@ class StaticRoad:
             lat = lat + amp * np.sin(puls * s + phase)
         return sx + s * dx + lat * lx, sy + s * dy + lat * ly
 
-    def _world_segments(self, near: list[int], s0: np.ndarray, stripes_count: int) -> np.ndarray:
+    def _world_segments(self, near: list[int], s0: dict[int, float], stripes_count: int) -> np.ndarray:
         """World ends ``(x0, y0, x1, y1)`` of every stripe stock draws for the lanes ``near``.
 
         They depend on the stripe windows ``s0`` only (not on the origin's fraction), so they
         are computed once per window set and kept (:data:`SEGMENT_MEMO_SIZE`); the same
         arrays, from the same float expressions, as computing them every frame.
         """
-        key = (stripes_count, tuple(near), tuple(s0[near].tolist()))
+        key = (stripes_count, tuple(near), tuple([s0[i] for i in near]))
         memo = self._segments
         world = memo.get(key)
         if world is not None:
             memo.move_to_end(key)
             return world
+        windows = np.zeros(len(self.lanes))
+        for i, value in s0.items():
+            windows[i] = value
+        s0 = windows
         steps = self._steps.get(stripes_count)
         if steps is None:
             steps = self._steps[stripes_count] = np.arange(stripes_count) * self.spacing
@@ -292,18 +299,17 @@ class StaticRoad:
         for i in self.fallback_lanes:
             LaneGraphics.display(self.lanes[i], surface)
 
-        # lanes whose stripes can reach the view (world rectangle, with margin)
-        view_lo = np.asarray(origin, dtype=float) - margin / scaling
-        view_hi = view_lo + (np.array([width_px, height_px], dtype=float) + 2 * margin) / scaling
-        ids = self.striped_lanes
-        near = ids[
-            np.all(self.bbox_hi[ids] >= view_lo, axis=1)
-            & np.all(self.bbox_lo[ids] <= view_hi, axis=1)
-        ].tolist()
-        s0 = np.zeros(len(self.lanes))
-        geometry = self.geometry
+        # lanes whose stripes can reach the view (world rectangle, with margin), in lane order
         ox, oy = float(origin[0]), float(origin[1])
-        for i in {*near, *self.line_lanes}:
+        vx0, vy0 = ox - margin / scaling, oy - margin / scaling
+        vx1 = vx0 + (width_px + 2 * margin) / scaling
+        vy1 = vy0 + (height_px + 2 * margin) / scaling
+        near = [i for i, lx, ly, hx, hy in self.boxes
+                if hx >= vx0 and hy >= vy0 and lx <= vx1 and ly <= vy1]
+        s0: dict[int, float] = {}
+        geometry = self.geometry
+        half = stripes_count // 2
+        for i in (near if not self.line_lanes else sorted({*near, *self.line_lanes})):
             g = geometry[i]
             # stock LaneGraphics.display: the stripe window follows the surface origin
             # (native_lanes gives stock's local_coordinates bit for bit on these lane types)
@@ -311,7 +317,7 @@ class StaticRoad:
                 s_origin = local_coordinates(g, ox, oy)[0]
             else:
                 s_origin, _ = self.lanes[i].local_coordinates(origin)
-            s0[i] = (int(s_origin) // spacing - stripes_count // 2) * spacing
+            s0[i] = (int(s_origin) // spacing - half) * spacing
             for side in self.line_sides.get(i, ()):
                 LaneGraphics.continuous_line(self.lanes[i], surface, stripes_count, s0[i], side)
         if not near:

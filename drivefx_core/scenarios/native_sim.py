@@ -30,6 +30,7 @@ vehicle of another class (MDPVehicle, a user's subclass).
 
 from __future__ import annotations
 
+import abc
 import math
 from typing import Any
 
@@ -66,6 +67,9 @@ _tan, _arctan, _arcsin, _sin, _cos, _power = (
 )
 _f64 = np.float64
 _NO_BOX = (-math.inf, -math.inf, math.inf, math.inf)
+#: side of the closest-lane search's grid cells [m] (a power of two), and cells kept
+CELL = 4.0
+CELLS_KEPT = 4096
 
 
 def backend_of(config: Any) -> str:
@@ -77,6 +81,35 @@ def backend_of(config: Any) -> str:
             f"faster simulation) or 'highway' (stock highway-env code)."
         )
     return value
+
+
+#: isinstance answers per type, valid while abc's cache token is unchanged (RoadObject is an
+#: ABC: a ``register`` call changes the token, and the answers are asked again)
+_KINDS: dict[tuple[type, type], bool] = {}
+_KINDS_TOKEN: list = [None]
+
+
+def _isinstance_cached(obj: Any, cls: type) -> bool:
+    token = abc.get_cache_token()
+    if token != _KINDS_TOKEN[0]:
+        _KINDS.clear()
+        _KINDS_TOKEN[0] = token
+    kind = obj.__class__
+    key = (kind, cls)
+    found = _KINDS.get(key)
+    if found is None:
+        found = isinstance(obj, cls)
+        if type(obj) is kind:  # no __class__ trickery: the answer is the type's
+            _KINDS[key] = found
+    return found
+
+
+def _is_landmark(obj: Any) -> bool:
+    return _isinstance_cached(obj, Landmark)
+
+
+def _is_vehicle(obj: Any) -> bool:
+    return _isinstance_cached(obj, Vehicle)
 
 
 def _clip(x: float, lo: float, hi: float) -> float:
@@ -120,6 +153,8 @@ class _RoadCache:
         self.search: dict[tuple[Any, bool], list[tuple[LaneGeometry, float, tuple]]] = {}
         #: lane index -> its position in ``lanes`` (stock's graph order)
         self.position_of = {index: i for i, (index, _, _) in enumerate(self.lanes)}
+        #: grid cell -> lanes by lower bound (:meth:`_cell_candidates`)
+        self.cells: dict[tuple[int, int], list[tuple[float, int]]] = {}
 
     def of(self, lane: Any) -> LaneGeometry:
         return self.geometry[id(lane)]
@@ -155,6 +190,30 @@ class _RoadCache:
                         lanes.append((prev_lane, -prev_lane.length))
             found = [(self.of(ln), offset, on_lane_box(ln) or _NO_BOX) for ln, offset in lanes]
             self.search[key] = found
+        return found
+
+    def _cell_candidates(self, px: float, py: float) -> list[tuple[float, int]]:
+        """``(bound, i)`` for every lane, by bound: a lower bound of the distance from any
+        point of ``(px, py)``'s grid cell to lane ``i``'s box (so of its stock distance).
+
+        Cells are :data:`CELL` m squares (a power of two: ``px / CELL`` and the cell's
+        corners are exact); for a point in the cell, each of ``dx`` and ``dy`` to a box
+        is at least the cell's, the same operations rounded the same way.
+        """
+        cx, cy = math.floor(px / CELL), math.floor(py / CELL)
+        found = self.cells.get((cx, cy))
+        if found is None:
+            x0, y0 = cx * CELL, cy * CELL
+            x1, y1 = x0 + CELL, y0 + CELL
+            found = []
+            for i, (_, _, (xmin, ymin, xmax, ymax)) in enumerate(self.lanes):
+                dx = xmin - x1 if x1 < xmin else (x0 - xmax if x0 > xmax else 0.0)
+                dy = ymin - y1 if y1 < ymin else (y0 - ymax if y0 > ymax else 0.0)
+                found.append((math.sqrt(dx * dx + dy * dy), i))
+            found.sort()
+            if len(self.cells) >= CELLS_KEPT:
+                self.cells.clear()
+            self.cells[(cx, cy)] = found
         return found
 
     def closest_lane_index(self, position: np.ndarray, heading: Any, hint: Any = None) -> Any:
@@ -198,9 +257,12 @@ class _RoadCache:
         if best_d != best_d:
             return RoadNetwork.get_closest_lane_index(self.network, position, heading)
         sqrt = math.sqrt
-        for i, (_, g, (xmin, ymin, xmax, ymax)) in enumerate(lanes):
+        for bound, i in self._cell_candidates(px, py):
+            if bound > best_d:  # every later lane's bound is larger still
+                break
             if i == first:
                 continue
+            _, g, (xmin, ymin, xmax, ymax) = lanes[i]
             dx = xmin - px if px < xmin else (px - xmax if px > xmax else 0.0)
             if dx > best_d:
                 continue
@@ -230,6 +292,7 @@ class NativeRoadMixin:
     #: its lane coordinates per lane geometry, computed once (None outside ``act``)
     _xy_memo: dict[int, tuple[float, float]] | None = None
     _lc_memo: dict[tuple[int, int], tuple[float, float]] | None = None
+    _others: list[tuple[Any, tuple[float, float]]] | None = None
 
     def _local(self, g: LaneGeometry, v: Any) -> tuple[float, float]:
         """``local_coordinates`` of ``v``'s position on lane ``g`` (memoised within act)."""
@@ -257,11 +320,12 @@ class NativeRoadMixin:
         s = self._local(searched[0][0], vehicle)[0]
         s_front = s_rear = None
         v_front = v_rear = None
-        xy, memo = self._xy_memo, self._lc_memo
-        for v in self.vehicles + self.objects:
-            if v is vehicle or isinstance(v, Landmark):
+        xy, memo, others = self._xy_memo, self._lc_memo, self._others
+        if others is None:  # outside act: stock's loop over vehicles and objects
+            others = [(v, None) for v in self.vehicles + self.objects if not _is_landmark(v)]
+        for v, found_xy in others:
+            if v is vehicle:
                 continue
-            found_xy = None if xy is None else xy.get(id(v))
             if found_xy is not None:
                 px, py = found_xy
             else:
@@ -271,7 +335,7 @@ class NativeRoadMixin:
                 # outside fast_lanes' on_lane box: stock's on_lane is False (NaN is not outside)
                 if px < x0 or px > x1 or py < y0 or py > y1:
                     continue
-                if memo is None or found_xy is None:
+                if memo is None or found_xy is None or xy is None:
                     s_v, lat_v = local_coordinates(g, px, py)
                 else:
                     key = (id(g), id(v))
@@ -298,7 +362,7 @@ class NativeRoadMixin:
 
     def _acceleration(self, idm: Any, ego: Any, front: Any) -> float:
         """``IDMVehicle.acceleration(ego, front)`` with ``idm``'s parameters."""
-        if not ego or not isinstance(ego, Vehicle):
+        if not ego or not _is_vehicle(ego):
             return 0
         target = getattr(ego, "target_speed", 0)
         if ego.lane and ego.lane.speed_limit is not None:
@@ -460,9 +524,11 @@ class NativeRoadMixin:
         vehicles = self.vehicles
         frozen = all(type(v) is IDMVehicle or type(v) is Vehicle for v in vehicles)
         if frozen:
-            self._xy_memo = {id(v): (float(v.position[0]), float(v.position[1]))
-                             for v in vehicles + self.objects}
+            xy = self._xy_memo = {id(v): (float(v.position[0]), float(v.position[1]))
+                                  for v in vehicles + self.objects}
             self._lc_memo = {}
+            # what neighbour_vehicles loops over: vehicles and objects but landmarks, in order
+            self._others = [(v, xy[id(v)]) for v in vehicles + self.objects if not _is_landmark(v)]
         try:
             for vehicle in vehicles:
                 kind = type(vehicle)
@@ -471,7 +537,7 @@ class NativeRoadMixin:
                 else:
                     vehicle.act()
         finally:
-            self._xy_memo = self._lc_memo = None
+            self._xy_memo = self._lc_memo = self._others = None
 
     def step(self, dt: float) -> None:
         """Step the dynamics of each entity, then collisions, as ``Road.step``."""
