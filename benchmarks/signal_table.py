@@ -80,6 +80,17 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _passes(r: dict) -> str:
+    """``pass``, and for ``norm=train`` how many rollouts act blind before the statistics follow."""
+    from drivefx_core.signalcheck import MIN_FEATURE_SCALE, MIN_SPREAD
+
+    first = r.get("feature_scale_first_rollout"), r.get("spread_first_rollout")
+    if None in first or (first[0] >= MIN_FEATURE_SCALE and first[1] >= MIN_SPREAD):
+        return "pass"
+    n = r.get("blind_updates")
+    return f"pass (first {n} rollout{'s' if n != 1 else ''} blind)"
+
+
 def compact(rows: list[dict]) -> str:
     """One row per extractor: the default's (``auto``) numbers, and whether each other mode passes."""
     by = {}
@@ -94,7 +105,7 @@ def compact(rows: list[dict]) -> str:
         cells = []
         for mode in modes:
             r = m.get(mode)
-            cells.append("-" if r is None else ("pass" if r["passed"] else
+            cells.append("-" if r is None else (_passes(r) if r["passed"] else
                          f"**fails** ({r['feature_scale']:.1g} scale, {r['min_gradient_ratio']:.1g} grad)"))
         lines.append(f"| {name} | {min(d['spread_acting'], d['spread_learning']):.2g} | {d['feature_scale']:.2g} | "
                      f"{d['min_gradient_ratio']:.2g} | " + " | ".join(cells) + " |")

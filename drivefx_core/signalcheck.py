@@ -12,7 +12,13 @@ frames of a scenario and measures, in both modes PPO runs the network in:
 - **acting** (``set_training_mode(False)``, the rollouts) and **learning**
   (``True``, the updates): the *spread* of the features across frames, the mean
   over features of their standard deviation across frames divided by the mean
-  absolute feature (0: every frame gives the same features);
+  absolute feature (0: every frame gives the same features). Under ``norm=train``
+  (SB3's own BatchNorm handling) the rollouts act with running statistics that
+  start at the identity and follow the batch statistics from the first update on,
+  so acting is judged after the updates it takes to see (``blind_updates``: each
+  update is :data:`UPDATE_FORWARDS` train-mode forwards; refused only beyond
+  :data:`MAX_BLIND_UPDATES`), and the first rollout's blind acting is recorded beside
+  it (``spread_first_rollout``);
 - **learning**: each trainable layer's gradient norm over its weight norm under a
   random regression loss on a linear head (the mean over the frames of the
   squared error to random targets), the smallest over layers and which layer.
@@ -47,6 +53,13 @@ MIN_GRADIENT_RATIO: float = 1e-5
 MIN_FEATURE_SCALE: float = 1e-4
 #: Frames the check feeds (and, for ``norm=calibrate``, the statistics come from).
 CHECK_FRAMES: int = 64
+#: Train-mode forwards of one PPO update at the committed protocol's settings (4 epochs
+#: x 8 minibatches): each moves ``norm=train``'s running statistics by the layer's
+#: momentum towards the batch statistics (torchvision's MobileNetV3: 0.01, so 27% after
+#: one update, 96% after ten).
+UPDATE_FORWARDS: int = 32
+#: ``norm=train`` fails when acting is still blind after this many updates.
+MAX_BLIND_UPDATES: int = 16
 
 
 class BlindExtractorError(DrivefxError):
@@ -79,6 +92,12 @@ class SignalReport:
     #: them gates it (a residual branch's last BatchNorm scale, timm's zero_init_last):
     #: they get gradient once that weight moves, so they are not counted as dead
     gated_layers: list[str] = field(default_factory=list)
+    #: ``norm=train`` only: the updates after which acting first sees (None: beyond
+    #: :data:`MAX_BLIND_UPDATES`), and the first rollout's acting spread and scale, with
+    #: the initial running statistics (the ``*_acting`` values are after those updates)
+    blind_updates: int | None = None
+    spread_first_rollout: float | None = None
+    feature_scale_first_rollout: float | None = None
     #: every trainable layer's gradient/weight ratio, in module order
     gradient_ratios: dict[str, float] = field(default_factory=dict)
 
@@ -111,6 +130,10 @@ class SignalReport:
         if self.has_batchnorm and self.norm == "freeze":
             return ("likely BatchNorm frozen at its initial statistics (mean 0, variance 1) from "
                     "scratch; use norm=calibrate (statistics from the scenario's frames) or norm=group")
+        if self.has_batchnorm and self.norm == "train":
+            return (f"likely BatchNorm acting with running statistics that start at the identity and "
+                    f"still do not see after {MAX_BLIND_UPDATES} updates (their momentum); use norm=group "
+                    "or norm=calibrate")
         if self.has_batchnorm and self.norm == "calibrate":
             return "BatchNorm was calibrated, so look at the backbone's activations or input adapter"
         return ("likely vanishing activations or a dead input adapter (value range, resize); "
@@ -209,6 +232,47 @@ def _gated(policy: Any, x: Any, ratios: Mapping[str, float]) -> list[str]:
     return [n for n in zero if after.get(n, 0.0) > 0.0]
 
 
+def _acting_after_updates(policy: Any, x: Any) -> tuple[Any, int | None]:
+    """``norm=train``: acting features once the running statistics have followed the batch
+    statistics for the fewest updates (1 to :data:`MAX_BLIND_UPDATES`) after which acting
+    passes the spread and scale thresholds; and that number (None: never within).
+
+    The weights do not move here, so every train-mode forward of ``x`` has the same batch
+    statistics ``b`` and after ``n`` forwards a running statistic is exactly
+    ``r0 (1 - m)**n + b (1 - (1 - m)**n)``: computed, not iterated.
+    """
+    import torch
+
+    ext = policy.features_extractor
+    bns = [m for m in ext.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+           and m.track_running_stats and m.running_mean is not None]
+    initial = [(m.running_mean.clone(), m.running_var.clone()) for m in bns]
+    saved = [m.momentum for m in bns]
+    policy.set_training_mode(True)
+    with torch.no_grad():
+        for m in bns:
+            m.momentum = 1.0  # one forward: running statistics = this batch's
+        ext(x)
+    for m, mom in zip(bns, saved, strict=True):
+        m.momentum = mom
+    batch = [(m.running_mean.clone(), m.running_var.clone()) for m in bns]
+    policy.set_training_mode(False)
+    updates, acting = 1, None
+    while True:
+        with torch.no_grad():
+            for m, (m0, v0), (mb, vb) in zip(bns, initial, batch, strict=True):
+                # minus the learning forward measure_signal already ran (exact, not off by one)
+                keep = (1.0 - (m.momentum if m.momentum is not None else 0.1)) ** (UPDATE_FORWARDS * updates - 1)
+                m.running_mean.copy_(m0 * keep + mb * (1.0 - keep))
+                m.running_var.copy_(v0 * keep + vb * (1.0 - keep))
+            acting = ext(x)
+        if feature_spread(acting) >= MIN_SPREAD and float(acting.abs().mean()) >= MIN_FEATURE_SCALE:
+            return acting, updates
+        if updates >= MAX_BLIND_UPDATES:
+            return acting, None
+        updates += 1
+
+
 def build_as_ppo(extractor: str, obs_space: Any, extractor_kwargs: Mapping[str, Any] | None = None,
                  net_arch: Any = None) -> Any:
     """SB3's ``ActorCriticCnnPolicy`` with drivefx's ``policy_kwargs``: the network PPO trains."""
@@ -274,6 +338,10 @@ def measure_signal(
         policy.set_training_mode(True)
         learning, ratios = _regression_gradients(ext, x)
         gated = _gated(policy, x, ratios)
+        first_rollout, blind_updates = None, None
+        if ext.norm == "train" and has_batchnorm(ext.backbone):
+            first_rollout = acting
+            acting, blind_updates = _acting_after_updates(policy, x)
         policy.set_training_mode(False)
     counted = {k: v for k, v in ratios.items() if k not in gated}
     if counted:
@@ -291,6 +359,9 @@ def measure_signal(
         min_gradient_layer=worst, first_layer_gradient_ratio=ratios[first] if first else float("inf"),
         has_batchnorm=has_batchnorm(ext.backbone) or _was_batchnorm(ext),
         layers=len(ratios), gated_layers=gated, gradient_ratios=ratios,
+        blind_updates=blind_updates,
+        spread_first_rollout=None if first_rollout is None else feature_spread(first_rollout),
+        feature_scale_first_rollout=None if first_rollout is None else float(first_rollout.abs().mean()),
     )
 
 
@@ -334,6 +405,8 @@ def check_signal(
 
 __all__ = [
     "CHECK_FRAMES",
+    "MAX_BLIND_UPDATES",
+    "UPDATE_FORWARDS",
     "MIN_FEATURE_SCALE",
     "MIN_GRADIENT_RATIO",
     "MIN_SPREAD",

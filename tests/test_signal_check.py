@@ -15,6 +15,7 @@ import pytest
 from drivefx_core.errors import DrivefxError
 from drivefx_core.registry import get_registry
 from drivefx_core.signalcheck import (
+    MAX_BLIND_UPDATES,
     MIN_GRADIENT_RATIO,
     MIN_SPREAD,
     BlindExtractorError,
@@ -141,3 +142,20 @@ def test_drivefx_check_runs_the_signal_check_and_fails_a_blind_network():
     rows = json.loads(result.output)
     signal = [c for r in rows for c in r["checks"] if c["check"].startswith("signal")]
     assert signal and not signal[0]["passed"] and "BatchNorm" in signal[0]["message"]
+
+
+def test_train_mode_acts_blind_only_in_its_first_rollout_and_is_not_refused(frames):
+    """SB3's own BatchNorm handling: running statistics at the identity act blind until the
+    first update moves them to the batch statistics; the check judges acting after it."""
+    a, calib = frames
+    report = measure_signal("mobilenet_v3_small", a, {"norm": "train"}, calibration_frames=calib)
+    assert report.norm == "train" and report.passed(), report.message()
+    # the first rollout is the blind network of norm=freeze, and is recorded as such
+    assert report.feature_scale_first_rollout < 1e-4
+    # torchvision's MobileNetV3 BatchNorm momentum is 0.01: several updates pass before it sees
+    assert 2 <= report.blind_updates <= MAX_BLIND_UPDATES
+    assert report.feature_scale > 1e-3 and report.spread_acting >= MIN_SPREAD
+    assert json.dumps(report.to_dict())
+    # without BatchNorm nothing moves: no first-rollout numbers
+    plain = measure_signal("nature_cnn", a, {"norm": "train"}, calibration_frames=calib)
+    assert plain.spread_first_rollout is None
