@@ -174,15 +174,19 @@ def test_a_setting_changed_at_reset_is_not_served_stale(change):
 def test_envs_of_other_configs_in_one_process_stay_exact():
     """Two frame sizes, opponents and traffic settings, stepped interleaved in one process."""
     other = {"opponents_range": [4, 5], "opponent_speed_range": [7.0, 9.5], "ego_speed": 9.0}
+    # the render perturbations' kind of change: stock's grey weights (float conversion), zoom
+    render = {**P64, "observation": {"observation_shape": [64, 64], "scaling": 3.0,
+                                     "weights": [0.2989, 0.587, 0.114]}}
     pairs = [
         (_stock(P64, 3), _native(P64, 3)),
         (_stock({}, 4), _native({}, 4)),
         (_stock({**P64, **other}, 3), _native({**P64, **other}, 3)),
+        (_stock(render, 3), _native(render, 3)),
     ]
     run = Lockstep(*pairs, actions_seed=3)
     run.run(80)
     networks = {id(pair[1].unwrapped.road.network) for pair in pairs}
-    assert len(networks) == 3  # one network per env, never shared
+    assert len(networks) == len(pairs)  # one network per env, never shared
 
 
 def test_a_patched_lane_class_builds_a_new_network(monkeypatch):

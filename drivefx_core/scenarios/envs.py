@@ -1,5 +1,13 @@
 """The drivefx environments: highway-env base envs with a shared image observation.
 
+One job: turning highway-env's base envs into drivefx scenario envs. Everything here
+is that contract and its inputs: the config a scenario env accepts (merged and
+checked before highway-env sees it), the behaviour every scenario shares
+(:class:`DrivefxEnvMixin`: spaces, observation copy, termination reasons, reward
+terms, ``info``) and what each scenario changes (its subclass); the fast and exact
+machinery it switches on lives in fast_render, fast_lanes, native_sim and
+reset_cache.
+
 Heavy module (imports highway_env and pygame): it is only imported when a
 scenario env is made, through the entry-point strings in ``registry.py``.
 

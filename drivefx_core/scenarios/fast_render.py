@@ -1,5 +1,11 @@
 """Fast, pixel-exact grey observations for the drivefx scenarios (project issue #5).
 
+One job: drawing one grey observation frame with highway-env's pixels, faster. Its
+parts are the stages of that one frame, in order (the road, the vehicles, the grey
+conversion and the frame stack) and share the frame's surface, its pixel
+conversions and the memo discipline (keyed on exactly what stock draws from); none
+is used without the others.
+
 Stock highway-env redraws the whole road every frame: ``RoadGraphics.display``
 walks every lane, computes ~55 stripe positions per lane side one by one in
 Python (``lane.position``, ``vec2pix``) and calls ``pygame.draw.line`` for each,

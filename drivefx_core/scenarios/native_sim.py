@@ -1,5 +1,11 @@
 """The native simulation backend: highway-env's traffic simulation, exact and faster (issue #25).
 
+One job: a ``Road``'s ``act`` and ``step`` (IDM, MOBIL's IDM terms, steering, the
+bicycle model, the neighbour and closest-lane searches, the collision pre-check)
+as stock computes them, on Python floats. The lane caches here
+(:class:`_RoadCache`, :class:`NativeRoadNetwork`) exist only for those
+computations; the scalar lane geometry they call is native_lanes.py.
+
 Config key ``backend``: ``"native"`` (this module) or ``"highway"`` (stock
 highway-env code). With ``"native"``, :func:`install_native` switches an env's
 ``Road`` to :class:`NativeRoad` after every reset. Its ``act`` and ``step``
