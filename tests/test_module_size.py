@@ -23,11 +23,7 @@ MARKER = "One job:"
 #: Modules over MAX_LINES, or about to be (uncommitted work), whose reason another engineer
 #: is writing (issue #26). Remove an entry when its docstring has the marker: a test fails
 #: on an entry whose module has its reason now, or is gone.
-PENDING_REASON: frozenset[str] = frozenset({
-    "drivefx_core/scenarios/envs.py",
-    "drivefx_core/scenarios/fast_render.py",
-    "drivefx_core/scenarios/native_sim.py",
-})
+PENDING_REASON: frozenset[str] = frozenset()
 
 
 def line_count(path: Path) -> int:
