@@ -51,7 +51,8 @@ def test_a_study_recorded_with_norm_in_its_settings_still_compares_equal():
     from drivefx_core.study.settings import build_config, comparable_settings, study_settings
     from tests.conftest import REPO
 
-    old = json.loads((REPO / "results" / "paper-cpu" / "study.json").read_text())
+    # results/paper-cpu's study.json as committed before issue #24 (the correction replaces it)
+    old = json.loads((REPO / "tests" / "data" / "pre_issue24_study_settings.json").read_text())
     assert old["settings"]["extractor"]["norm"] == "freeze"
     cfg, _ = resolve_rollout(build_config(REPO / "configs" / "paper-cpu.toml"))
     assert fingerprint(comparable_settings(old["settings"])) == fingerprint(study_settings(cfg))
