@@ -22,23 +22,13 @@ case "$EXTRACTOR" in  # the committed study's planned speed options (results/pap
   mobilenet_v3_small) PRECISION=fp32 ;;
   *) PRECISION=bf16 ;;
 esac
-commit=$(git -C "$PIN" rev-parse HEAD)
-log="$STUDY.sittings.csv"
-mkdir -p "$(dirname "$STUDY")"
-[ -f "$log" ] || echo "start,last_seen,wall_s,exit,commit" > "$log"
-start=$(date -u +%FT%TZ); t0=$(date +%s)
-beat() {
-  local rc=$1
-  grep -v "^$start," "$log" > "$log.tmp"; mv "$log.tmp" "$log"
-  echo "$start,$(date -u +%FT%TZ),$(( $(date +%s) - t0 )),$rc,$commit" >> "$log"
-}
-( while sleep 30; do beat running; done ) & beater=$!
+. "$(dirname "${BASH_SOURCE[0]}")/sittings.sh"
+sittings_start "$STUDY" "$PIN"
 cd "$PIN" && SDL_VIDEODRIVER=offscreen PYTHONPATH="$PIN" "$PY" -m drivefx_core.cli.main compare \
   "$EXTRACTOR" --config configs/paper-cpu.toml --seeds "$SEEDS" --out "$STUDY" \
   --set extractor.norm="$MODE" --set extractor.precision="$PRECISION" \
   --set extractor.channels_last=true --set extractor.fused_adam=true \
   --no-progress --no-report
 rc=$?
-kill $beater 2>/dev/null
-beat $rc
+sittings_end $rc
 exit $rc

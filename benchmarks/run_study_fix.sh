@@ -36,17 +36,8 @@ for src in $REUSE; do
     [ -e "$dest" ] || { mkdir -p "$(dirname "$dest")"; cp -a "$trial" "$dest"; echo "reused $trial"; }
   done
 done
-commit=$(git -C "$PIN" rev-parse HEAD)
-log="$STUDY.sittings.csv"
-mkdir -p "$STUDY"
-[ -f "$log" ] || echo "start,last_seen,wall_s,exit,commit" > "$log"
-start=$(date -u +%FT%TZ); t0=$(date +%s)
-beat() {
-  local rc=$1
-  grep -v "^$start," "$log" > "$log.tmp"; mv "$log.tmp" "$log"
-  echo "$start,$(date -u +%FT%TZ),$(( $(date +%s) - t0 )),$rc,$commit" >> "$log"
-}
-( while sleep 30; do beat running; done ) & beater=$!
+. "$(dirname "${BASH_SOURCE[0]}")/sittings.sh"
+sittings_start "$STUDY" "$PIN"
 cd "$PIN" && SDL_VIDEODRIVER=offscreen PYTHONPATH="$PIN" "$PY" -m drivefx_core.cli.main compare \
   --config configs/paper-cpu.toml --seeds 5 --out "$STUDY" --jobs "$JOBS" \
   --set extractors.mobilenet_v3_small.precision=fp32 --set extractor.precision=bf16 \
@@ -59,6 +50,5 @@ if [ $rc -eq 0 ]; then
   SDL_VIDEODRIVER=offscreen PYTHONPATH="$PIN" "$PY" -m drivefx_core.cli.main report "$STUDY" --media
   rc=$?
 fi
-kill $beater 2>/dev/null
-beat $rc
+sittings_end $rc
 exit $rc
