@@ -25,6 +25,7 @@ from typing import Any, NoReturn
 
 from drivefx_core.errors import ConfigError
 from drivefx_core.registry import get_registry
+from drivefx_core.runtime.machine import cpu_bf16_flags, cpu_capability, cpu_model
 from drivefx_core.version import __version__
 
 # distribution name -> key in versions.json
@@ -51,12 +52,24 @@ def _dist_version(name: str) -> str | None:
         return None
 
 
+def cpu_description() -> str:
+    """The CPU model, torch's dispatch level and native-bf16 flags, e.g. ``AMD EPYC; AVX512;
+    avx512_bf16``: what picks oneDNN's kernels. Two CPUs that differ here can train the same
+    trial (same fingerprint, same code) to other results, since the kernels round differently
+    and RL amplifies it (docs/reproducing-the-paper.md, "Same settings, another CPU")."""
+    try:
+        return "; ".join([cpu_model() or "unknown CPU", cpu_capability(), *cpu_bf16_flags()])
+    except Exception:  # provenance must never stop a trial
+        return "unknown"
+
+
 def versions() -> dict[str, Any]:
-    """Python, library and plugin versions of this process (written to ``versions.json``)."""
+    """Python, library and plugin versions of this process, and its CPU (written to ``versions.json``)."""
     out: dict[str, Any] = {
         "python": platform.python_version(),
         "platform": platform.platform(),
         "host": socket.gethostname(),
+        "cpu": cpu_description(),
     }
     for dist, key in _DISTRIBUTIONS.items():
         out[key] = _dist_version(dist)

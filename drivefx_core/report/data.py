@@ -32,9 +32,11 @@ EXPORT_FILE = "export.json"  # drivefx_core.study.folders.EXPORT_FILE (a layer a
 STEP_KEY = "time/total_timesteps"
 TRAIN_RETURN_KEY = "rollout/ep_rew_mean"
 
-#: version keys shown in the report (versions.json of every trial)
+#: version keys shown in the report (versions.json of every trial); ``cpu`` too, since
+#: another CPU trains the same trial to other numbers (trials before drivefx recorded it
+#: have none)
 VERSION_KEYS = ("python", "torch", "torchvision", "stable_baselines3", "highway_env", "gymnasium",
-                "numpy", "drivefx", "timm", "cuda")
+                "numpy", "drivefx", "timm", "cuda", "cpu")
 
 
 @dataclass
