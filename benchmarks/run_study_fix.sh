@@ -4,10 +4,12 @@
 # 0..4, with the speed options the committed study recorded pinned, from a checkout
 # pinned at one commit. The new BatchNorm default changes two arms' networks
 # (mobilenet_v3_small and resnet18 from scratch: norm=auto is group for them); the
-# other three have the fingerprints of their committed trials, so their rerun checks
-# that the committed numbers reproduce at this commit (and gives every arm the
-# per-update diagnostics, which the committed trials predate). The committed study's
-# trained models were not kept, so its trials cannot be copied in.
+# other three have the fingerprints of their committed trials, but the committed study
+# ran on an Intel Xeon VM and another CPU trains the same fingerprint to other numbers
+# (docs/reproducing-the-paper.md, "Same settings, another CPU"), so rerunning them puts
+# every arm on one kind of machine, and gives every arm the per-update diagnostics the
+# committed trials predate. The committed study's trained models were not kept, so its
+# trials cannot be copied in. Finish it on the same kind of CPU (versions.json's cpu).
 #
 #   git worktree add --detach /work/pin9 <commit>
 #   PIN=/work/pin9 STUDY=/work/studies/paper-cpu-fix \
