@@ -7,8 +7,12 @@
 #   nohup setsid bash benchmarks/resume_issue24.sh >> /work/studies/resume_issue24.log 2>&1 &
 set -u
 HERE=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
-R=$(mktemp -d /tmp/drivefx-issue24-XXXX)
-cp "$HERE/run_study_fix.sh" "$HERE/run_bn_ablation.sh" "$HERE/sittings.sh" "$R/"
+if [ -z "${DRIVEFX_RESUME_COPY:-}" ]; then  # run a copy of this script and its helpers
+  R=$(mktemp -d /tmp/drivefx-issue24-XXXX)
+  cp "$HERE/resume_issue24.sh" "$HERE/run_study_fix.sh" "$HERE/run_bn_ablation.sh" "$HERE/sittings.sh" "$R/"
+  DRIVEFX_RESUME_COPY=1 exec bash "$R/resume_issue24.sh" "$@"
+fi
+R=$HERE
 S=${STUDIES:-/work/studies}
 PIN_FIX=${PIN_FIX:-/work/pin9}     # f2441b7: the correction study's commit
 PIN_CAL=${PIN_CAL:-/work/pin7}     # e345c54: the calibrate arm's commit (its seed 0 ran there)

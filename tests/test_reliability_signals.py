@@ -174,7 +174,10 @@ def test_sighup_to_the_whole_run_stops_it(tmp_path):
     assert _no_process_left(proc.pid) == []
 
 
-RAY_STEPS = 1472
+# more steps than the test ever trains: the stop must land mid-training however fast the
+# machine (1472 steps finished before Ray's cancellation on a quiet machine once the native
+# simulation got faster; 448 did on a loaded one), and the rerun is stopped once it resumed
+RAY_STEPS = 1_000_000
 
 
 @pytest.mark.timeout(600)
@@ -182,8 +185,6 @@ def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "study"
     trial = out / "nature_cnn" / "seed_0"
-    # 1472 steps, not 448: the stop goes through Ray's task cancellation, which on a loaded
-    # machine took long enough for a 448-step trial to finish first (state done, not interrupted)
     proc = _start(_args(out, RAY_STEPS, "--executor", "ray"))
     _wait_training(proc, trial, past=128, timeout=480)  # a Ray cluster starts first
     took, err = _stop(proc, signal.SIGTERM, group=False)
@@ -193,11 +194,13 @@ def test_sigterm_stops_a_ray_compare_and_a_local_rerun_resumes(tmp_path):
     _check_interrupted(trial, "")  # the task was cancelled: KeyboardInterrupt inside it
     assert _checkpoint_steps(trial)
     assert _no_process_left(proc.pid, within=20) == []  # Ray's own processes included
+    stopped_at = max(_checkpoint_steps(trial))
     rerun = _start(_args(out, RAY_STEPS))  # either executor resumes the other's study
-    _, err = rerun.communicate(timeout=240)
-    assert rerun.returncode == 0, err
-    st = _status(trial)
-    assert st["state"] == "done" and st["resumed_from"] >= 128
+    st = _wait_training(rerun, trial, past=stopped_at + 64, timeout=240)
+    assert st["resumed_from"] == stopped_at, st  # from the Ray run's last checkpoint, not from 0
+    _, err = _stop(rerun, signal.SIGTERM, group=False)
+    assert rerun.returncode == 143 and "Traceback" not in err, err
+    assert _no_process_left(rerun.pid) == []
 
 
 @pytest.mark.timeout(600)  # starts its own Ray cluster: slow on a loaded machine
