@@ -51,3 +51,32 @@ def test_the_flags_are_in_the_report_section():
     assert "nature_cnn` seed" not in md
     rec["arms"][0]["flags"] = {}
     assert "No seed's files show" in to_markdown(diagnostics_blocks(rec))
+
+
+def test_compare_says_it_when_a_finished_trial_could_not_learn(tmp_path):
+    """The done line of `compare`/`train` carries the flags of the trial's own logs."""
+    import csv
+
+    from drivefx_core.cli.study import _result_line
+    from drivefx_core.trial import TrialResult
+    from drivefx_core.trialfolder import PROGRESS_FILE
+
+    def trial(ev: list[float]) -> TrialResult:
+        folder = tmp_path / f"t{len(list(tmp_path.iterdir()))}"
+        folder.mkdir()
+        with open(folder / PROGRESS_FILE, "w", newline="") as f:
+            w = csv.DictWriter(f, ["time/total_timesteps", "train/explained_variance"])
+            w.writeheader()
+            w.writerows(_ppo(ev))
+        return TrialResult(label="resnet18", extractor="resnet18", seed=0, out=str(folder), state="done",
+                           evaluation={"mean_return": 15.2, "mean_survival_s": 3.6, "crash_rate": 0.0},
+                           train_seconds=5330.0)
+
+    flat = _result_line(trial([0.0] * 40)).splitlines()
+    assert len(flat) == 2 and flat[0].startswith("  done    resnet18 seed 0: return 15.20")
+    assert flat[1].strip().startswith("could not learn? value function explained nothing")
+    assert len(_result_line(trial([0.0] * 10 + [0.4] * 30)).splitlines()) == 1
+    # a folder without logs (e.g. exported elsewhere) says nothing extra
+    gone = trial([])
+    (tmp_path / gone.out.split("/")[-1] / PROGRESS_FILE).unlink()
+    assert len(_result_line(gone).splitlines()) == 1

@@ -46,11 +46,22 @@ def _result_line(res) -> str:
     )
     if res.note:  # re-evaluated or repaired: never call that "trained"
         tag = res.note
-    return (
+    line = (
         f"  done    {where}: return {_fmt(ev.get('mean_return'))}, survival "
         f"{_fmt(ev.get('mean_survival_s'), 1)} s, crash {_fmt(ev.get('crash_rate'))}, "
         f"train {_fmt(res.train_seconds, 1)} s [{tag}]"
     )
+    return "\n".join([line, *(f"          could not learn? {f}" for f in _learning_flags(res.out))])
+
+
+def _learning_flags(folder: str) -> list[str]:
+    """What a finished trial's own logs say it could not learn (the report's learning flags,
+    docs/extractors.md): said when it finishes, not only in the report."""
+    from drivefx_core.report.data import read_csv_rows
+    from drivefx_core.report.diagnostics import learning_flags
+    from drivefx_core.trialfolder import DIAGNOSTICS_FILE, PROGRESS_FILE
+
+    return learning_flags(read_csv_rows(Path(folder) / PROGRESS_FILE), read_csv_rows(Path(folder) / DIAGNOSTICS_FILE))
 
 
 @click.command("train")
