@@ -243,9 +243,10 @@ def _acting_after_updates(policy: Any, x: Any) -> tuple[Any, int | None]:
     """
     import torch
 
+    from drivefx_core.model.norm import batchnorm_layers
+
     ext = policy.features_extractor
-    bns = [m for m in ext.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
-           and m.track_running_stats and m.running_mean is not None]
+    bns = batchnorm_layers(ext)
     initial = [(m.running_mean.clone(), m.running_var.clone()) for m in bns]
     saved = [m.momentum for m in bns]
     policy.set_training_mode(True)

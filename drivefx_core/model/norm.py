@@ -41,9 +41,14 @@ _BN_TYPES = (nn.BatchNorm1d, nn.BatchNorm2d, nn.BatchNorm3d, nn.SyncBatchNorm)
 LEGACY_NORM = "freeze"
 
 
+def batchnorm_layers(module: nn.Module) -> list[nn.Module]:
+    """The BatchNorm layers of ``module`` that keep running statistics, in module order."""
+    return [m for m in module.modules() if isinstance(m, _BN_TYPES) and m.track_running_stats]
+
+
 def has_batchnorm(module: nn.Module) -> bool:
     """Whether ``module`` holds a BatchNorm layer with running statistics."""
-    return any(isinstance(m, _BN_TYPES) and m.track_running_stats for m in module.modules())
+    return bool(batchnorm_layers(module))
 
 
 def calibrate_batchnorm(module: nn.Module, batches: Iterable[torch.Tensor]) -> int:
@@ -58,7 +63,7 @@ def calibrate_batchnorm(module: nn.Module, batches: Iterable[torch.Tensor]) -> i
     from torch.optim.swa_utils import update_bn
 
     update_bn(batches, module)
-    return sum(1 for m in module.modules() if isinstance(m, _BN_TYPES) and m.track_running_stats)
+    return len(batchnorm_layers(module))
 
 
 def batchnorm_to_groupnorm(module: nn.Module, max_groups: int = 32) -> nn.Module:
