@@ -12,22 +12,21 @@ import pytest
 from drivefx_core.config import load_config
 from drivefx_core.errors import ConfigError
 
-# Allocates and frees a 64 MB tensor (above glibc's largest mmap threshold) 8 times, each
-# time touching every page (torch asks for no huge pages, unlike numpy), and prints the minor page faults of the last 5.
+# Allocates and frees a 64 MB tensor (above glibc's largest mmap threshold) 24 times, each
+# time touching every page (torch asks for no huge pages, unlike numpy), and prints each
+# allocation's minor page faults.
 FAULTS = """
 import json, resource, sys
 import torch
 from drivefx_core.allocator import apply_allocator
 took = apply_allocator(sys.argv[1])
 def once():
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     a = torch.empty(16_000_000); a.fill_(1.0); del a
-for _ in range(3):  # the heap settles in (two blocks may alternate)
-    once()
-f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(5):
-    once()
-print(json.dumps({"took": took, "faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0}))
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0
+print(json.dumps({"took": took, "faults": [once() for _ in range(24)]}))
 """
+BLOCK_PAGES = 64_000_000 // 4096
 
 
 def faults(mode: str) -> dict:
@@ -38,12 +37,16 @@ def faults(mode: str) -> dict:
 @pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="mallopt's behaviour is glibc's")
 def test_keep_reuses_freed_memory_and_system_does_not():
     system, keep = faults("system"), faults("keep")
-    pages = 5 * 64_000_000 // 4096
     assert system["took"] is False and keep["took"] is True
     # system: every array is a fresh mapping, each page faulted in again
-    assert system["faults"] > 0.8 * pages, system
-    # keep: the freed block is reused as it is
-    assert keep["faults"] < 0.05 * pages, keep
+    assert all(f > 0.8 * BLOCK_PAGES for f in system["faults"]), system
+    # keep: the heap grows while no freed block fits (torch's aligned request is a few
+    # bytes larger than the block it freed, so the first few allocations may extend the
+    # heap: at most 7 on 80 runs here, CI saw one such growth inside a 5-allocation
+    # window), then every allocation reuses freed pages as they are.
+    fresh = [f > 0.05 * BLOCK_PAGES for f in keep["faults"]]
+    assert not any(fresh[12:]), keep
+    assert sum(fresh) <= 8, keep
 
 
 def test_an_unknown_allocator_is_refused_in_one_line():
