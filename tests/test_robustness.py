@@ -313,3 +313,19 @@ def test_export_carries_the_matrix_and_the_report_rebuilds_it(study, matrix, tmp
     build_report(dest, media=False, reps=REPS, latency_reps=1)
     md = (dest / "report" / "report.md").read_text()
     assert "## Robustness" in md and "robustness_heatmap.png" in md
+
+
+def test_another_scenario_keeps_what_the_agent_sees_and_the_backend_only():
+    from drivefx_core.config import load_config
+    from drivefx_core.robustness.conditions import TrialRun, env_settings
+
+    cfg = load_config(sets=["env.scenario=paper", "env.config.backend=highway", "env.config.duration=12",
+                            "env.config.observation.scaling=2.0"])
+    trial = TrialRun(folder=Path("unused"), meta={}, config=cfg)
+    target, opts = env_settings(trial, Condition(scenario="highway"))
+    carried = opts.get("config") or {}
+    assert target == "highway"
+    assert carried.get("backend") == "highway" and carried["observation"]["scaling"] == 2.0
+    assert "duration" not in carried  # scenario-specific: the target's own duration holds
+    _, own = env_settings(trial, Condition())
+    assert (own.get("config") or {}).get("duration") == 12

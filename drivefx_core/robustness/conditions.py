@@ -34,8 +34,10 @@ from drivefx_core.study import check_out_dir
 from drivefx_core.trialfolder import TrialFolder
 
 IN_DISTRIBUTION = "in_distribution"
-#: env config keys that carry over to another scenario (the rest is scenario-specific)
-CARRIED_KEYS = ("observation", "fast_render", "fast_lanes")
+#: env config keys that carry over to another scenario (the rest is scenario-specific):
+#: what the agent sees and how the simulation is computed (``backend``: a trial trained
+#: on stock highway-env is evaluated on stock highway-env elsewhere too)
+CARRIED_KEYS = ("observation", "fast_render", "fast_lanes", "backend")
 
 
 @dataclass(frozen=True)
