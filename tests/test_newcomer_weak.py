@@ -107,3 +107,11 @@ def test_k02_a_rerun_with_nothing_to_do_keeps_an_up_to_date_report(tmp_path, mon
     from drivefx_core.cli.study import _report_up_to_date
 
     assert _report_up_to_date(out) is None
+    # so does newer report code (an upgraded or edited drivefx builds another report): date
+    # the study's files and the report long ago, older than the installed code
+    os.utime(index, (later + 100, later + 100))
+    assert _report_up_to_date(out) == index
+    for p in [*out.rglob("*")]:
+        if p.is_file():
+            os.utime(p, (1_000_000, 1_000_000))
+    assert _report_up_to_date(out) is None

@@ -200,7 +200,12 @@ def compare_command(extractors, steps, seeds, scenario, out, pretrained, config_
 
 def _report_up_to_date(study: Path) -> Path | None:
     """``report/index.html`` when it is newer than everything it is built from (K02: a rerun with
-    nothing to do rebuilt it, GIFs included, in longer than the trials took); else None."""
+    nothing to do rebuilt it, GIFs included, in longer than the trials took); else None.
+
+    "Everything" is the study's files and the report's own code: a report built by an older
+    drivefx (an upgrade, an edit in an editable install) is rebuilt.
+    """
+    import drivefx_core.report as report_package
     from drivefx_core.report import default_report_dir
 
     index = default_report_dir(study) / "index.html"
@@ -210,6 +215,7 @@ def _report_up_to_date(study: Path) -> Path | None:
         # summary, which every run rewrites from the same trials
         inputs = [p for p in study.glob("*/seed_*/*") if p.is_file()]
         inputs += [p for p in (study / "baselines.json", *study.glob("robustness/*.json")) if p.is_file()]
+        inputs += list(Path(report_package.__file__).parent.glob("*.py"))
         newest = max((p.stat().st_mtime for p in inputs), default=float("inf"))
     except OSError:
         return None
