@@ -27,6 +27,7 @@ import argparse
 import csv
 import math
 import re
+import statistics
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from datetime import datetime
@@ -484,6 +485,60 @@ def block_full_scale(files: StudyFiles) -> str:
                       "speed options chosen"], rows))
 
 
+#: (log file, column, label) of the per-seed training medians in the ``learning`` block
+LEARNING_COLUMNS: tuple[tuple[str, str, str], ...] = (
+    ("diagnostics.csv", "feature_scale", "feature scale"),
+    ("progress.csv", "train/approx_kl", "approx KL"),
+    ("progress.csv", "train/clip_fraction", "clip fraction"),
+    ("progress.csv", "train/explained_variance", "explained variance"),
+    ("diagnostics.csv", "grad_ratio_first", "first layer grad/weight"),
+)
+
+
+def _median_after_warmup(rows: Sequence[Mapping[str, str]], column: str) -> float | None:
+    """Median of ``column`` over a trial's updates after the first ``WARMUP_UPDATES`` (all of them
+    in a trial too short to have more; None: not logged)."""
+    from drivefx_core.report.diagnostics import WARMUP_UPDATES
+
+    values = []
+    for r in rows:
+        try:
+            v = float(r.get(column, "nan"))
+        except ValueError:
+            continue
+        if math.isfinite(v):
+            values.append(v)
+    values = values[WARMUP_UPDATES:] or values
+    return statistics.median(values) if values else None
+
+
+def block_learning(files: StudyFiles) -> str:
+    """Per seed: did it leave its untrained level, and how did its training go (its own logs)."""
+    from drivefx_core.report.data import read_csv_rows
+    from drivefx_core.report.diagnostics import WARMUP_UPDATES, learning_flags
+
+    rows = []
+    for arm in files.arms:
+        for t in sorted((t for t in files.report["trials"] if t["label"] == arm and t.get("state") == "done"),
+                        key=lambda t: t["seed"]):
+            folder = files.path / t["folder"]
+            logs = {name: read_csv_rows(folder / name) for name in ("progress.csv", "diagnostics.csv")}
+            untrained = read_json(folder / "evaluation_untrained.json")
+            before = untrained.get("mean_survival_s") if isinstance(untrained, dict) else None
+            cells = []
+            for name, column, _ in LEARNING_COLUMNS:
+                v = _median_after_warmup(logs[name], column) if logs[name] else None
+                cells.append("not logged" if v is None else f"{v:.2g}")
+            flags = learning_flags(logs["progress.csv"], logs["diagnostics.csv"])
+            rows.append([f"`{arm}`", t["seed"], f"{_num(before)} -> {_num(t.get('mean_survival_s'))}", *cells,
+                         "; ".join(flags) or "-"])
+    note = (f"Each training column is the median over the seed's PPO updates after the first "
+            f"{WARMUP_UPDATES} (`progress.csv`, `diagnostics.csv`); \"not logged\": the trial predates "
+            "drivefx's per-update diagnostics. \"could not learn?\" is the report's learning flags.\n\n")
+    return note + _table(["arm", "seed", "survival s: untrained -> trained",
+                          *(label for _, _, label in LEARNING_COLUMNS), "could not learn?"], rows)
+
+
 BLOCKS: dict[str, Callable[[StudyFiles], str]] = {
     "study": block_study,
     "ranking": block_ranking,
@@ -491,6 +546,7 @@ BLOCKS: dict[str, Callable[[StudyFiles], str]] = {
     "improvement": block_improvement,
     "power": block_power,
     "verdict": block_verdict,
+    "learning": block_learning,
     "cost": block_cost,
     "robustness": block_robustness,
     "full_scale": block_full_scale,

@@ -54,6 +54,18 @@ def test_every_block_is_computed_from_the_study_files(reported):
         assert f"`{c['id']}`" in blocks["robustness"]
     assert "Mean drop over every perturbation at level 3" in blocks["robustness"]
     assert "Smallest mean drop" in blocks["robustness"]  # 2 seeds: named, not called separable
+    # learning: one row per finished seed, each median read from that seed's own logs
+    import csv
+    import statistics
+
+    for t in rep["trials"]:
+        rows = list(csv.DictReader((reported / t["folder"] / "progress.csv").open()))
+        kl = [float(r["train/approx_kl"]) for r in rows if r.get("train/approx_kl")]
+        kl = statistics.median(kl[10:] or kl)  # a tiny trial has under 10 updates: all of them
+        untrained = json.loads((reported / t["folder"] / "evaluation_untrained.json").read_text())
+        line = next(ln for ln in blocks["learning"].splitlines() if ln.startswith(f"| `{t['label']}` | {t['seed']} |"))
+        assert f"{untrained['mean_survival_s']:.2f} -> {t['mean_survival_s']:.2f}" in line, line
+        assert f"| {kl:.2g} |" in line, (kl, line)
 
 
 def test_robustness_reading_separates_by_interval_and_flags_arms_that_learned_little():
