@@ -78,3 +78,42 @@ def test_plugins_shows_a_misspelt_hook_as_broken_with_the_right_name(tmp_path):
     assert not plugins["example"]["broken"] and not plugins["classic"]["broken"]
     table = run_cli("plugins", env={**env, "COLUMNS": "400"})
     assert table.returncode == 0 and "broken: unknown hook 'register_extractor'" in table.stdout
+
+
+def test_parameter_counts_are_kept_per_version_of_the_plugin_code(plugin_path, tmp_path, monkeypatch):
+    """list-extractors counts each network once per version of its factory's file (params.json)."""
+    import sys
+
+    import drivefx_core.cli.extractors as cli_extractors
+    from drivefx_core.introspect import PARAMS_CACHE_FILE
+    from drivefx_core.registry import reset_registry
+
+    monkeypatch.setenv("DRIVEFX_CACHE_DIR", str(tmp_path / "cache"))
+    make_plugin_dist(plugin_path, "drivefx-cached", "drivefx_cached", GOOD.format(name="cached_net"))
+    reset_registry()
+    count = cli_extractors._count_params
+    try:
+        first = cli_extractors.extractor_rows("cached_net")[0]["params"]
+        fresh = cli_extractors._count_params("cached_net")
+        assert first == fresh > 0
+        assert "cached_net" in (tmp_path / "cache" / PARAMS_CACHE_FILE).read_text()
+
+        def built(_name):
+            raise AssertionError("counted again although its code did not change")
+
+        monkeypatch.setattr(cli_extractors, "_count_params", built)
+        assert cli_extractors.extractor_rows("cached_net")[0]["params"] == first
+        # the plugin's file changes (8 output channels, not 4): counted again, the new count
+        source = plugin_path / "drivefx_cached.py"
+        source.write_text(source.read_text().replace("nn.Conv2d(ctx.in_channels, 4, 8, 8)",
+                                                     "nn.Conv2d(ctx.in_channels, 8, 8, 8)"))
+        st = source.stat()
+        os.utime(source, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
+        sys.modules.pop("drivefx_cached", None)
+        reset_registry()
+        monkeypatch.setattr(cli_extractors, "_count_params", count)
+        second = cli_extractors.extractor_rows("cached_net")[0]["params"]
+        assert second == cli_extractors._count_params("cached_net") != first
+    finally:
+        sys.modules.pop("drivefx_cached", None)
+        reset_registry()

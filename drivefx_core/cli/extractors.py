@@ -13,7 +13,7 @@ from rich.table import Table
 from drivefx_core.cli.tables import Column, print_table
 from drivefx_core.errors import ConfigError, DrivefxError, first_line
 from drivefx_core.extractor import DrivefxExtractor
-from drivefx_core.introspect import count_parameters, flops_per_observation
+from drivefx_core.introspect import count_parameters, flops_per_observation, paper_parameters
 from drivefx_core.model.extractor import image_space
 from drivefx_core.model.weights import candidate_files
 from drivefx_core.numbers import human
@@ -53,7 +53,7 @@ def _row(spec: ExtractorSpec) -> dict[str, Any]:
         "status": "ok",
     }
     try:
-        row["params"] = _count_params(spec.name)
+        row["params"] = paper_parameters(spec, _count_params)
     except Exception as exc:  # a plugin's factory bug must not hide the others
         row["status"] = f"build error: {type(exc).__name__}: {exc}"
     return row

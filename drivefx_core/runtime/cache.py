@@ -1,6 +1,8 @@
-"""The one calibration cache, ``$DRIVEFX_CACHE_DIR/speed.json``: where it is, reading and
-merging entries atomically. What an entry's key holds is the decision's business
-(:func:`drivefx_core.runtime.decide.cache_key`).
+"""drivefx's cache folder, ``$DRIVEFX_CACHE_DIR``: where it is, and reading and merging a
+cache file's entries atomically. Its files: ``speed.json``, the one calibration cache (what
+an entry's key holds is the decision's business, :func:`drivefx_core.runtime.decide.cache_key`),
+and ``params.json``, parameter counts of registered extractors
+(:func:`drivefx_core.introspect.paper_parameters`).
 """
 
 from __future__ import annotations
@@ -33,7 +35,8 @@ def cache_path() -> Path:
     return cache_dir() / CACHE_FILE
 
 
-def _read_cache(path: Path) -> dict[str, Any]:
+def read_cache(path: Path) -> dict[str, Any]:
+    """The entries of the cache file ``path`` ({} when it is missing, unreadable or another format)."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -44,13 +47,14 @@ def _read_cache(path: Path) -> dict[str, Any]:
     return entries if isinstance(entries, dict) else {}
 
 
-def _write_cache_entry(path: Path, key: str, entry: Mapping[str, Any]) -> None:
-    """Merge one entry into the cache file, atomically (temp file + ``os.replace``)."""
+def write_cache_entry(path: Path, key: str, entry: Mapping[str, Any]) -> None:
+    """Merge one entry into the cache file ``path``, atomically (temp file + ``os.replace``);
+    silently nothing where it cannot be written."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        entries = _read_cache(path)
+        entries = read_cache(path)
         entries[key] = dict(entry)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".speed-", suffix=".json")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}-", suffix=".json")
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             json.dump({"format": CACHE_FORMAT, "entries": entries}, f, indent=1, sort_keys=True)
         os.replace(tmp, path)

@@ -51,9 +51,9 @@ from drivefx_core.options import (
 from drivefx_core.registry import get_registry
 from drivefx_core.runtime.cache import (
     _jsonable,
-    _read_cache,
-    _write_cache_entry,
     cache_path,
+    read_cache,
+    write_cache_entry,
 )
 from drivefx_core.runtime.machine import (
     bf16_supported,
@@ -249,7 +249,7 @@ def resolve_speed(
         key, fields = cache_key(name, obs_shape, dev, cands, compile=compile,
                                 extractor_kwargs=extractor_kwargs, batch_size=batch_size,
                                 origin=f"{spec.distribution}=={spec.version}" if spec.distribution else "")
-        entry = _read_cache(path).get(key) if use_cache and not recalibrate else None
+        entry = read_cache(path).get(key) if use_cache and not recalibrate else None
         if entry and {"precision", "channels_last"} <= set(entry):
             source, calibration = "cache", entry
         else:
@@ -259,7 +259,7 @@ def resolve_speed(
             calibration["key"] = fields
             source = "calibrated"
             if use_cache:
-                _write_cache_entry(path, key, calibration)
+                write_cache_entry(path, key, calibration)
         prec, cl = calibration["precision"], bool(calibration["channels_last"])
     else:
         prec, cl = cands[0]
@@ -353,13 +353,13 @@ def resolve_fused_adam(
               **{k: m[k] for k in ("device", "device_name", "torch", "cpu_capability", "threads")}}
     key = "optim-" + hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:20]
     path = cache_path()
-    entry = _read_cache(path).get(key) if use_cache else None
+    entry = read_cache(path).get(key) if use_cache else None
     source = "cache"
     if not entry or "fused_adam" not in entry:
         entry = {**measure_fused_adam(extractor, obs_shape, dev, extractor_kwargs), "key": fields}
         source = "measured"
         if use_cache:
-            _write_cache_entry(path, key, entry)
+            write_cache_entry(path, key, entry)
     fused = bool(entry["fused_adam"])
     return fused, {"requested": value, "fused_adam": fused, "source": source, "measurement": entry}
 
