@@ -12,7 +12,10 @@ rescaled to match: first moment x ``c``, second x ``c^2``, so the optimiser's hi
 is the same history in the new units). One PPO update (the trial's ``n_epochs`` and
 minibatches, same shuffling seed) runs on that same rollout from the same weights, and its approx KL and
 clip fraction are printed. If only the features' size matters, KL grows with ``c``;
-if the mechanism is wrong, it stays put.
+if the mechanism is wrong, it stays put. Before any update it also prints how
+consistent the policy gradient is across the rollout's minibatches, how large it is,
+and how much the policy's action mean varies over the rollout's states
+(:func:`policy_gradient_consistency`).
 
     python benchmarks/feature_scale_probe.py /work/studies/paper-cpu-fix/squeezenet1_1/seed_1 \\
         --checkpoint 71680 --scales 1,3,10,30 --out benchmarks/results/feature_scale_probe
@@ -79,6 +82,51 @@ def one_update(model, c: float, seed: int, vf_coef: float | None = None) -> dict
     return {k.split("/", 1)[1]: float(v) for k, v in got.items() if k.startswith("train/")}
 
 
+def policy_gradient_consistency(model) -> dict[str, float]:
+    """How consistent the policy loss's gradient is across the rollout's minibatches, at the
+    checkpoint's weights (no step taken), and where the policy's action means sit.
+
+    ``consistency``: ||mean over minibatches of g|| / mean ||g|| over the whole network (1:
+    every minibatch pushes the same way; 1/sqrt(minibatches): no common direction), also for
+    the backbone and for the policy head alone. ``grad_norm``: mean ||g||.
+    """
+    import torch
+
+    policy = model.policy
+    parts = {
+        "all": [p for p in policy.parameters() if p.requires_grad],
+        "backbone": [p for p in policy.features_extractor.parameters() if p.requires_grad],
+        "policy head": [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()],
+    }
+    grads: dict[str, list[torch.Tensor]] = {k: [] for k in parts}
+    means = []
+    for batch in model.rollout_buffer.get(model.batch_size):
+        adv = batch.advantages
+        if model.normalize_advantage and len(adv) > 1:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        policy.zero_grad(set_to_none=True)
+        _, log_prob, _ = policy.evaluate_actions(batch.observations, batch.actions.float())
+        (-(adv * log_prob).mean()).backward()  # PPO's policy loss at ratio 1
+        for k, ps in parts.items():
+            grads[k].append(torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).flatten().float()
+                                       for p in ps]))
+        with torch.no_grad():
+            means.append(policy.get_distribution(batch.observations).distribution.mean.flatten().float())
+    policy.zero_grad(set_to_none=True)
+    out: dict[str, float] = {}
+    for k, gs in grads.items():
+        g = torch.stack(gs)
+        norms = g.norm(dim=1)
+        out[f"consistency {k}"] = float(g.mean(0).norm() / norms.mean())
+        out[f"grad_norm {k}"] = float(norms.mean())
+    mu = torch.cat(means)
+    out["minibatches"] = float(len(grads["all"]))
+    out["action mean |mu|"] = float(mu.abs().mean())
+    out["action mean std over states"] = float(mu.std())
+    out["action |mu| > 1"] = float((mu.abs() > 1).float().mean())
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("trial", help="a trial folder with checkpoints/")
@@ -120,6 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         buf = model.rollout_buffer.observations  # (steps, envs, *obs_shape)
         obs = torch.as_tensor(buf.reshape(-1, *buf.shape[2:])[:256]).float()
         scale0 = float(model.policy.extract_features(obs, model.policy.features_extractor).abs().mean())
+    consistency = policy_gradient_consistency(model)
+    print("  ".join(f"{k} {v:.3g}" for k, v in consistency.items()), flush=True)
     rows = []
     vf_coefs = [None] + [float(v) for v in args.vf_coefs.split(",") if v]
     for vf in vf_coefs:
@@ -130,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"x{c:g}, vf_coef {vf_used:g}: mean |feature| {scale0 * c:.3g}  approx KL {r['approx_kl']:.4g}  "
                   f"clip fraction {r['clip_fraction']:.3g}  value loss {r['value_loss']:.3g}", flush=True)
     result = {"trial": str(folder), "checkpoint": args.checkpoint, "seed": args.seed, "n_steps": model.n_steps,
-              "n_epochs": model.n_epochs, "rows": rows, "seconds": round(time.time() - t0, 1)}
+              "n_epochs": model.n_epochs, "gradient": consistency, "rows": rows, "seconds": round(time.time() - t0, 1)}
     if args.out:
         out = Path(args.out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -142,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
                  "|---|---|---|---|---|---|"]
         lines += [f"| {r['scale']:g} | {r['vf_coef']:g} | {r['feature_scale']:.3g} | {r['approx_kl']:.4g} | {r['clip_fraction']:.3g} | "
                   f"{r['value_loss']:.3g} |" for r in rows]
+        lines += ["", "At the checkpoint's weights, before any step (`policy_gradient_consistency`):", "",
+                  *(f"- {k}: {v:.3g}" for k, v in consistency.items())]
         out.with_suffix(".md").write_text("\n".join(lines) + "\n")
     return 0
 
