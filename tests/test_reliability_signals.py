@@ -301,9 +301,13 @@ def test_sigterm_stops_a_parallel_robustness_run_at_once_and_the_rerun_reuses_it
 
     study = tmp_path / "study"
     shutil.copytree(tiny_robust_study, study, ignore=shutil.ignore_patterns("robustness", "report"))
-    total = len(list(study.glob("*/seed_*/model.zip"))) * N_CONDITIONS
+    # --quick (level 2 of each perturbation, 13 conditions): the stop and the reuse are the
+    # same on fewer cells, and the rerun that finishes the matrix costs a third
+    plan = plan_robustness(study, quick=True)
+    total = len(list(study.glob("*/seed_*/model.zip"))) * len(plan.conditions)
+    assert len(plan.conditions) < N_CONDITIONS
     cells = study / "robustness" / "cells"
-    proc = _start(["robustness", str(study), "--jobs", "2", "--no-report"])
+    proc = _start(["robustness", str(study), "--jobs", "2", "--no-report", "--quick"])
     deadline = time.time() + 300
     while len(list(cells.rglob("*.json"))) < 2 and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
@@ -316,5 +320,5 @@ def test_sigterm_stops_a_parallel_robustness_run_at_once_and_the_rerun_reuses_it
     assert lines[-1] == "Stopped by SIGTERM: finished cells are kept; rerun the same command to resume.", err
     kept = len(list(cells.rglob("*.json")))
     assert 2 <= kept < total, (kept, total)
-    record = run_robustness(plan_robustness(study), jobs=2, reps=REPS, examples=False)
+    record = run_robustness(plan_robustness(study, quick=True), jobs=2, reps=REPS, examples=False)
     assert record["run"]["cached"] == kept and record["run"]["computed"] == total - kept, record["run"]
