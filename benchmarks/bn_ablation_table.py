@@ -11,6 +11,10 @@ averaged in.
 
     python benchmarks/bn_ablation_table.py --studies /work/studies --committed results/paper-cpu \
         --out benchmarks/results/bn_ablation
+
+Once ``benchmarks/finish_issue24.sh`` has replaced results/paper-cpu with the corrected
+study, the pre-correction study it read ``freeze`` from is ``/work/studies/paper-cpu-committed``
+(extracted from git by that script): pass it as ``--committed``.
 """
 
 from __future__ import annotations
