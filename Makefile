@@ -18,9 +18,9 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/drivefx compare --config configs/smoke.toml --steps 256 --seeds 1 --out studies/demo
 
-# The whole test suite.
+# The whole test suite (with its 25 slowest tests, to keep it well under 20 min on 2 cores).
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q --durations=25
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
