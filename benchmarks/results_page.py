@@ -37,6 +37,7 @@ from typing import Any
 from drivefx_core.errors import ConfigError
 from drivefx_core.provenance import read_json
 from drivefx_core.report.stats import aggregate
+from drivefx_core.trialfolder import DIAGNOSTICS_FILE, PROGRESS_FILE, UNTRAINED_FILE
 
 FOCUS = "sam_msnet"  # the paper's arm: its claims are about this one
 METRIC_NAMES = {"survival_s": "survival (s)", "return": "return"}
@@ -487,11 +488,11 @@ def block_full_scale(files: StudyFiles) -> str:
 
 #: (log file, column, label) of the per-seed training medians in the ``learning`` block
 LEARNING_COLUMNS: tuple[tuple[str, str, str], ...] = (
-    ("diagnostics.csv", "feature_scale", "feature scale"),
-    ("progress.csv", "train/approx_kl", "approx KL"),
-    ("progress.csv", "train/clip_fraction", "clip fraction"),
-    ("progress.csv", "train/explained_variance", "explained variance"),
-    ("diagnostics.csv", "grad_ratio_first", "first layer grad/weight"),
+    (DIAGNOSTICS_FILE, "feature_scale", "feature scale"),
+    (PROGRESS_FILE, "train/approx_kl", "approx KL"),
+    (PROGRESS_FILE, "train/clip_fraction", "clip fraction"),
+    (PROGRESS_FILE, "train/explained_variance", "explained variance"),
+    (DIAGNOSTICS_FILE, "grad_ratio_first", "first layer grad/weight"),
 )
 
 
@@ -522,14 +523,14 @@ def block_learning(files: StudyFiles) -> str:
         for t in sorted((t for t in files.report["trials"] if t["label"] == arm and t.get("state") == "done"),
                         key=lambda t: t["seed"]):
             folder = files.path / t["folder"]
-            logs = {name: read_csv_rows(folder / name) for name in ("progress.csv", "diagnostics.csv")}
-            untrained = read_json(folder / "evaluation_untrained.json")
+            logs = {name: read_csv_rows(folder / name) for name in (PROGRESS_FILE, DIAGNOSTICS_FILE)}
+            untrained = read_json(folder / UNTRAINED_FILE)
             before = untrained.get("mean_survival_s") if isinstance(untrained, dict) else None
             cells = []
             for name, column, _ in LEARNING_COLUMNS:
                 v = _median_after_warmup(logs[name], column) if logs[name] else None
                 cells.append("not logged" if v is None else f"{v:.2g}")
-            flags = learning_flags(logs["progress.csv"], logs["diagnostics.csv"])
+            flags = learning_flags(logs[PROGRESS_FILE], logs[DIAGNOSTICS_FILE])
             rows.append([f"`{arm}`", t["seed"], f"{_num(before)} -> {_num(t.get('mean_survival_s'))}", *cells,
                          "; ".join(flags) or "-"])
     note = (f"Each training column is the median over the seed's PPO updates after the first "
