@@ -358,17 +358,12 @@ def measure_signal(
         feature_scale=float(a.abs().mean()),
         min_gradient_ratio=ratios[worst] if worst else float("inf"),
         min_gradient_layer=worst, first_layer_gradient_ratio=ratios[first] if first else float("inf"),
-        has_batchnorm=has_batchnorm(ext.backbone) or _was_batchnorm(ext),
+        has_batchnorm=bool(getattr(ext, "had_batchnorm", has_batchnorm(ext.backbone))),
         layers=len(ratios), gated_layers=gated, gradient_ratios=ratios,
         blind_updates=blind_updates,
         spread_first_rollout=None if first_rollout is None else feature_spread(first_rollout),
         feature_scale_first_rollout=None if first_rollout is None else float(first_rollout.abs().mean()),
     )
-
-
-def _was_batchnorm(ext: Any) -> bool:
-    # norm=group replaced the BatchNorms: the cause text still needs to know
-    return ext.norm == "group"
 
 
 def scenario_frames(scenario: str = "paper", env_options: Mapping[str, Any] | None = None,

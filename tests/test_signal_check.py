@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from drivefx_core.errors import DrivefxError
@@ -100,6 +101,15 @@ def test_every_built_in_extractor_passes_with_its_defaults(name, frames):
     a, calib = frames
     report = measure_signal(name, a, {}, calibration_frames=calib)
     assert report.passed(), report.message()
+    # recorded as built: BatchNorm where the backbone has it, whatever norm made of it
+    # (norm=group replaces it; squeezenet1_1 and nature_cnn never had any)
+    import gymnasium as gym
+
+    from drivefx_core.extractor import DrivefxExtractor
+    from drivefx_core.model.norm import has_batchnorm
+
+    plain = DrivefxExtractor(gym.spaces.Box(0, 255, a.shape[1:], np.uint8), extractor=name, norm="freeze")
+    assert report.has_batchnorm == has_batchnorm(plain.backbone), (name, report.norm)
 
 
 def test_compare_refuses_a_blind_arm_before_training_and_allow_blind_overrides(tmp_path):

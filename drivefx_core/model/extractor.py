@@ -216,6 +216,8 @@ class ConcreteExtractor(BaseFeaturesExtractor):
             path = locate_weights(spec, weights)
             load_pretrained(self.backbone, spec, self.adapter.out_channels, path)
             self.weights_file = str(path)
+        #: the backbone as built had BatchNorm layers (before ``norm=group`` replaced them)
+        self.had_batchnorm = has_batchnorm(self.backbone)
         if norm == "group":
             batchnorm_to_groupnorm(self.backbone)
         # norm=calibrate: statistics from real frames after SB3's initialisation
