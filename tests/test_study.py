@@ -266,6 +266,9 @@ def test_sigkill_mid_trial_then_rerun_completes(tmp_path):
     status = json.loads((second / "status.json").read_text())
     assert status["state"] == "done" and status["attempts"] == 2
     assert status["resumed_from"] >= 32 and status["timesteps"] == 480
+    # and the step-0 network's records of its first attempt (a resume measures neither again)
+    assert status["signal"] == killed_status["signal"] and status["signal"]["passed"] is True
+    assert status["untrained_eval_seconds"] == killed_status["untrained_eval_seconds"]
     with open(second / "progress.csv") as fh:
         steps = [int(float(r["time/total_timesteps"])) for r in csv.DictReader(fh)]
     assert steps == list(range(32, 481, 32))  # logs stitched: no gap, no duplicate

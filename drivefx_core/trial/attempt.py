@@ -83,6 +83,9 @@ from drivefx_core.trialfolder import (
 FORMAT_VERSION = 1
 
 
+#: status.json entries about the step-0 network, kept by a resumed attempt
+STEP0_RECORDS = ("signal", "untrained_eval_seconds")
+
 class _TrialRun:
     """One attempt at the trial of ``spec``: its status, its curve rows, what it opens and closes.
 
@@ -279,6 +282,9 @@ class _TrialRun:
             "error": None,
             "note": self.note,
         }
+        # what was measured on the step-0 network: a resume does not measure it again
+        # (train() does, and overwrites these, when it starts from scratch)
+        self.status.update({k: prev[k] for k in STEP0_RECORDS if k in prev})
         self.write_status()
         if cfg.train.torch_threads:
             import torch
