@@ -85,7 +85,7 @@ def test_parameter_counts_are_kept_per_version_of_the_plugin_code(plugin_path, t
     import sys
 
     import drivefx_core.cli.extractors as cli_extractors
-    from drivefx_core.introspect import PARAMS_CACHE_FILE
+    from drivefx_core.cli.extractors import PARAMS_CACHE_FILE
     from drivefx_core.registry import reset_registry
 
     monkeypatch.setenv("DRIVEFX_CACHE_DIR", str(tmp_path / "cache"))

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
 import json
+import os
 from typing import Any
 
 import click
@@ -13,12 +15,13 @@ from rich.table import Table
 from drivefx_core.cli.tables import Column, print_table
 from drivefx_core.errors import ConfigError, DrivefxError, first_line
 from drivefx_core.extractor import DrivefxExtractor
-from drivefx_core.introspect import count_parameters, flops_per_observation, paper_parameters
+from drivefx_core.introspect import count_parameters, flops_per_observation
 from drivefx_core.model.extractor import image_space
 from drivefx_core.model.weights import candidate_files
 from drivefx_core.numbers import human
 from drivefx_core.options import PAPER_OBS_SHAPE
 from drivefx_core.registry import get_registry
+from drivefx_core.runtime.cache import cache_dir, read_cache, write_cache_entry
 from drivefx_core.spec import ExtractorSpec
 
 #: what ``describe`` accepts: at least one frame of 8x8 px; the largest is what memory holds
@@ -57,6 +60,44 @@ def _row(spec: ExtractorSpec) -> dict[str, Any]:
     except Exception as exc:  # a plugin's factory bug must not hide the others
         row["status"] = f"build error: {type(exc).__name__}: {exc}"
     return row
+
+
+#: the cache file of :func:`paper_parameters`, in drivefx's cache folder
+PARAMS_CACHE_FILE = "params.json"
+
+
+def _code_stamp(factory: Any) -> list[Any] | None:
+    """Where ``factory``'s code is and the state of that file (None: unknown, never cached)."""
+    obj = factory if inspect.isroutine(factory) or inspect.isclass(factory) else type(factory)
+    try:
+        path = inspect.getsourcefile(obj)
+        st = os.stat(path) if path else None
+    except (TypeError, OSError):
+        return None
+    return [path, st.st_mtime_ns, st.st_size] if st else None
+
+
+def paper_parameters(spec: Any, count: Any) -> int:
+    """``count(spec.name)``, the extractor's parameters at the paper's input, remembered.
+
+    ``drivefx list-extractors`` builds every registered network to count it, about 10 s
+    for the 17 built-ins on 2 cores; the count is kept in ``$DRIVEFX_CACHE_DIR/params.json``
+    under the extractor's name, its plugin's distribution and version, torch's version and
+    the path, modification time and size of the file that holds its factory: a new version
+    or an edited plugin file is counted again. A factory whose file is unknown is counted
+    every time.
+    """
+    stamp = _code_stamp(spec.factory)
+    if stamp is None:
+        return int(count(spec.name))
+    key = repr([spec.name, spec.distribution, spec.version, torch.__version__, *stamp])
+    path = cache_dir() / PARAMS_CACHE_FILE
+    entry = read_cache(path).get(key)
+    if isinstance(entry, dict) and isinstance(entry.get("params"), int):
+        return entry["params"]
+    n = int(count(spec.name))
+    write_cache_entry(path, key, {"params": n})
+    return n
 
 
 def _count_params(name: str) -> int:

@@ -2,7 +2,7 @@
 cache file's entries atomically. Its files: ``speed.json``, the one calibration cache (what
 an entry's key holds is the decision's business, :func:`drivefx_core.runtime.decide.cache_key`),
 and ``params.json``, parameter counts of registered extractors
-(:func:`drivefx_core.introspect.paper_parameters`).
+(:func:`drivefx_core.cli.extractors.paper_parameters`).
 """
 
 from __future__ import annotations
