@@ -116,6 +116,10 @@ def describe(exc: BaseException) -> str:
         return signal_name(received()) if received() else "KeyboardInterrupt (Ctrl-C or ray.cancel)"
     if isinstance(exc, SystemExit):
         return f"SystemExit({exc.code}) (a Ray worker receiving SIGTERM exits this way)"
+    if received() is not None:
+        # the stop surfaced as another exception: raised inside a callback that torch's
+        # autograd engine (or a C extension) calls, it comes back as a RuntimeError
+        return f"{signal_name(received())} (raised as {type(exc).__name__} where it landed)"
     return type(exc).__name__
 
 
