@@ -50,6 +50,9 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER = ("sam_msnet", "mobilenet_v3_small", "squeezenet1_1", "resnet18", "nature_cnn")
 SPEED_AUTO = ("--precision", "auto", "--channels-last", "auto", "--fused-adam", "auto")
 TAIL_LINES = 30
+#: after a killed step's SIGKILL, how long its output pipe may take to close: the killed group
+#: releases it at once; only a process in another session (a Ray daemon) holds it longer
+PIPE_GRACE_S = 5
 #: the paper study of docs/performance.md: 4 backbones from scratch and the 3 with
 #: ImageNet weights (sam_msnet has none), 3 seeds, 5M steps each
 STUDY_TRIALS, STUDY_STEPS = 4 * 3 + 3 * 3, 5_000_000
@@ -127,7 +130,7 @@ class Check:
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             try:
-                output, _ = proc.communicate(timeout=20)
+                output, _ = proc.communicate(timeout=PIPE_GRACE_S)
             except subprocess.TimeoutExpired as exc:  # a process of another session holds the pipe
                 partial = exc.output or ""
                 output = partial.decode(errors="replace") if isinstance(partial, bytes) else partial
