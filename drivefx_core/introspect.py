@@ -31,4 +31,3 @@ def flops_per_observation(module: nn.Module, obs_shape: tuple[int, ...]) -> int:
         return int(counter.get_total_flops())
     finally:
         module.train(was_training)
-

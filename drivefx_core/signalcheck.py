@@ -358,7 +358,7 @@ def measure_signal(
         feature_scale=float(a.abs().mean()),
         min_gradient_ratio=ratios[worst] if worst else float("inf"),
         min_gradient_layer=worst, first_layer_gradient_ratio=ratios[first] if first else float("inf"),
-        has_batchnorm=bool(getattr(ext, "had_batchnorm", has_batchnorm(ext.backbone))),
+        has_batchnorm=ext.had_batchnorm,
         layers=len(ratios), gated_layers=gated, gradient_ratios=ratios,
         blind_updates=blind_updates,
         spread_first_rollout=None if first_rollout is None else feature_spread(first_rollout),

@@ -86,6 +86,7 @@ FORMAT_VERSION = 1
 #: status.json entries about the step-0 network, kept by a resumed attempt
 STEP0_RECORDS = ("signal", "untrained_eval_seconds")
 
+
 class _TrialRun:
     """One attempt at the trial of ``spec``: its status, its curve rows, what it opens and closes.
 
