@@ -82,6 +82,10 @@ class ContractReport:
     passed: list[str] = field(default_factory=list)
 
 
+#: batch-1 vs batch-N forwards must agree to this fraction of the largest output feature
+BATCH_AGREEMENT_RTOL = 1e-3
+
+
 def _space(shape: tuple[int, int, int]) -> gym.spaces.Box:
     return gym.spaces.Box(0, 255, shape, np.uint8)
 
@@ -114,9 +118,18 @@ def _check_forward(name: str, shape, features_dim: int, kwargs: dict[str, Any]) 
     with torch.no_grad():
         batched = ext(x)
         single = torch.cat([ext(x[i : i + 1]) for i in range(3)])
-    if not torch.allclose(batched, single, rtol=1e-4, atol=1e-5):
-        err = (batched - single).abs().max().item()
-        raise _fail(name, f"batch-1 vs batch-N {shape}", f"outputs differ by up to {err:.3g} in eval mode")
+    # Tolerance relative to the output's size, not element by element: batch 1 and batch 3 run
+    # different convolution kernels whose float32 sums differ by ~1e-5 to 1e-4 of the largest
+    # feature (measured: 0.0133 on a pretrained MobileNet whose features reach 339, and 3e-5 on
+    # a feature near 0 that an element-wise rtol failed). An extractor that mixes samples (batch
+    # statistics in eval mode, a reshape across the batch) is off by the features' own size.
+    err = (batched - single).abs().max().item()
+    scale = batched.abs().max().item()
+    if not err <= BATCH_AGREEMENT_RTOL * scale + 1e-6:
+        raise _fail(name, f"batch-1 vs batch-N {shape}",
+                    f"outputs differ by up to {err:.3g} in eval mode ({err / max(scale, 1e-12):.2g} of the "
+                    f"largest feature, {scale:.3g}; tolerated {BATCH_AGREEMENT_RTOL:g}): does forward mix the "
+                    "samples of a batch?")
 
 
 def _check_ppo(name: str, features_dim: int, kwargs: dict[str, Any], workdir: Path) -> None:

@@ -57,3 +57,29 @@ def test_the_kit_catches_a_broken_extractor():
 
     with get_registry().plugin(Plugin(), name="kit-bad"), pytest.raises(AssertionError, match="no gradient.*unused"):
         check_extractor("kit_bad", ppo=False)
+
+
+def test_the_kit_catches_an_extractor_that_mixes_the_samples_of_a_batch():
+    """A forward that uses the batch (here: subtracts the batch mean, as BatchNorm left in train
+    mode would) fails batch-1 vs batch-N, while float noise between kernels does not (above)."""
+    from torch import nn
+
+    from drivefx_core import ExtractorSpec, hookimpl
+
+    class BatchMixer(nn.Module):
+        def __init__(self, ctx):
+            super().__init__()
+            self.conv = nn.Conv2d(ctx.in_channels, 4, 8, 8)
+
+        def forward(self, x):
+            y = self.conv(x)
+            return y - y.mean(0, keepdim=True)
+
+    class Plugin:
+        @hookimpl
+        def register_extractors(self, register):
+            register(ExtractorSpec(name="kit_mixer", family="t", summary="s", factory=BatchMixer))
+
+    with get_registry().plugin(Plugin(), name="kit-mixer"), \
+            pytest.raises(AssertionError, match=r"batch-1 vs batch-N.*mix the samples"):
+        check_extractor("kit_mixer", ppo=False)
