@@ -39,7 +39,7 @@ LAYERS: tuple[tuple[str, tuple[str, ...]], ...] = (
     # the trial folder (names, checks, TrialFolder) sits with the evaluation: its checks read
     # evaluation records, and the untrained baseline writes through it
     ("evaluation", ("drivefx_core.evaluation", "drivefx_core.trialfolder", "drivefx_core.trialfolder.*",
-                    "drivefx_core.integrity", "drivefx_core.baselines")),
+                    "drivefx_core.baselines")),
     ("trial", ("drivefx_core.trial", "drivefx_core.trial.*")),
     ("executors", ("drivefx_core.executors", "drivefx_core.executors.*")),
     # reading study folders and their statistics: the study's summary uses them, the report more;

@@ -83,7 +83,7 @@ def train_command(extractor, scenario, steps, seed, out, config_file, sets, prog
         config=config_source(config_file), sets=sets, command=sys.argv, progress=progress,
     )
     echo_notices(spec.notices)
-    from drivefx_core.integrity import check_trial
+    from drivefx_core.trialfolder.checks import check_trial
 
     damage = check_trial(spec.out)
     if damage.damaged:

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 from drivefx_core.config import Config
-from drivefx_core.integrity import move_aside, study_record_problem
 from drivefx_core.provenance import (
     atomic_write_json,
     fingerprint,
@@ -20,6 +19,7 @@ from drivefx_core.trial import (
     TrialSpec,
     is_done,
 )
+from drivefx_core.trialfolder.checks import move_aside, study_record_problem
 
 
 @dataclass

@@ -11,12 +11,6 @@ from typing import Any
 from drivefx_core import studylock
 from drivefx_core.config import fingerprint_settings
 from drivefx_core.errors import ConfigError
-from drivefx_core.integrity import (
-    check_trial,
-    evaluation_problem,
-    read_json_file,
-    study_record_problem,
-)
 from drivefx_core.provenance import (
     atomic_write_json,
     diff_keys,
@@ -32,6 +26,12 @@ from drivefx_core.study.record import StudyPlan
 from drivefx_core.study.settings import comparable_settings
 from drivefx_core.trial import check_trial_folder
 from drivefx_core.trialfolder import CONFIG_FILE, STATUS_FILE, UNTRAINED_FILE
+from drivefx_core.trialfolder.checks import (
+    check_trial,
+    evaluation_problem,
+    read_json_file,
+    study_record_problem,
+)
 
 
 def check_existing_study(plan: StudyPlan) -> None:

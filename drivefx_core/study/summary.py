@@ -20,13 +20,13 @@ from drivefx_core.baselines import (
 )
 from drivefx_core.errors import ConfigError
 from drivefx_core.evaluation import Evaluation
-from drivefx_core.integrity import evaluation_problem, study_record_problem
 from drivefx_core.provenance import (
     atomic_write_text,
     read_json,
 )
 from drivefx_core.study.folders import STUDY_FILE, SUMMARY_CSV, SUMMARY_MD, is_export
 from drivefx_core.trial import read_result
+from drivefx_core.trialfolder.checks import evaluation_problem, study_record_problem
 
 
 def t95(df: int) -> float:

@@ -413,7 +413,7 @@ class _TrialRun:
         self.add_curve_row(int(model.num_timesteps), ev, "final", train_seconds)
         model_sha = sha256_file(self.out / MODEL_FILE)
         # the fingerprint and the model's checksum here too: status.json can be rebuilt
-        # from this record if it is lost (drivefx_core.integrity)
+        # from this record if it is lost (drivefx_core.trialfolder.checks)
         record = {**ev.to_dict(), "label": spec.label or spec.extractor, "extractor": spec.extractor,
                   "seed": spec.seed, "train_seconds": round(train_seconds, 3),
                   "eval_seconds": round(eval_seconds, 3), "fingerprint": spec.fingerprint,

@@ -46,7 +46,7 @@ class TrialResult:
 
 def is_done(folder: str | os.PathLike) -> bool:
     """A finished, verified trial: ``status.json`` says done, ``evaluation.json`` is
-    readable and ``model.zip`` is intact (checksums; :mod:`drivefx_core.integrity`)."""
+    readable and ``model.zip`` is intact (checksums; :mod:`drivefx_core.trialfolder.checks`)."""
     return check_trial(folder).done
 
 

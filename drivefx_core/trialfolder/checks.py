@@ -1,7 +1,5 @@
 """Is a finished trial really finished? Checksums, checks and what a rerun can repair.
 
-(Moved here from ``drivefx_core/integrity.py``, which re-exports it.)
-
 "Done" means verified, not just a word in ``status.json``: the status says done,
 ``evaluation.json`` is readable, and ``model.zip`` is intact (its SHA-256 equals
 the one recorded when it was written; a folder written before checksums existed
