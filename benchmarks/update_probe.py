@@ -25,7 +25,7 @@ def main() -> None:
     import torch
 
     from drivefx_core.extractor import calibrate_norm
-    from drivefx_core.signalcheck import _gradient_ratios, build_as_ppo, scenario_frames
+    from drivefx_core.signalcheck import build_as_ppo, gradient_ratios, scenario_frames
 
     torch.set_num_threads(1)
     env = {"config": {"observation": {"observation_shape": [64, 64], "scaling": 2.0}, "duration": 30}}
@@ -63,7 +63,7 @@ def main() -> None:
             after = ext(x).abs().mean().item()
         policy.set_training_mode(True)
         heads_loss(policy, x, gen)
-        ratios = _gradient_ratios(ext)
+        ratios = gradient_ratios(ext)
         print(f"{name} {norm} {steps} steps of {bs}: mean |feature| {before:.3g} -> {after:.3g} "
               f"(x{after / before:.3g}); smallest grad/weight after {min(ratios.values()):.2g}, "
               f"first layer {next(iter(ratios.values())):.2g}; {seconds:.1f} s", flush=True)

@@ -183,7 +183,9 @@ def trainable_layers(module: Any) -> list[tuple[str, list[Any]]]:
     return layers
 
 
-def _gradient_ratios(module: Any) -> dict[str, float]:
+def gradient_ratios(module: Any) -> dict[str, float]:
+    """``{layer: gradient norm / weight norm}`` for every trainable layer of ``module``, from
+    the gradients a backward pass left (a layer without gradient: 0; with zero weights: inf)."""
     import torch
 
     out: dict[str, float] = {}
@@ -211,7 +213,7 @@ def _regression_gradients(ext: Any, x: Any) -> tuple[Any, dict[str, float]]:
     ext.zero_grad(set_to_none=True)
     loss = ((learning.float() @ head.to(x.device) - target.to(x.device)) ** 2).mean()
     loss.backward()
-    ratios = _gradient_ratios(ext)
+    ratios = gradient_ratios(ext)
     ext.zero_grad(set_to_none=True)
     return learning.detach(), ratios
 
@@ -411,6 +413,7 @@ __all__ = [
     "build_as_ppo",
     "check_signal",
     "feature_spread",
+    "gradient_ratios",
     "measure_signal",
     "scenario_frames",
 ]
