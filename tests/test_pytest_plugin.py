@@ -153,3 +153,26 @@ def test_selection_by_pattern_by_pyproject_name_and_by_ini(project, tmp_path, mo
     unknown = _pytest(project, "--drivefx-contract=tp_smal")  # the option overrides the ini value
     unknown.assert_outcomes(failed=1)
     unknown.stdout.fnmatch_lines(["unknown extractor 'tp_smal'. Did you mean: tp_small*"])
+
+
+def test_the_example_plugins_own_suite_passes_from_its_own_folder():
+    """The example plugin's tests, run as its author runs them: plain ``pytest`` in its folder.
+    ``drivefx_contract = "auto"`` adds the contract test, and the fixture follows the example's
+    own extractor only. (drivefx's suite does not collect that folder itself: from drivefx's
+    root the fixture would follow drivefx's own 17 built-ins, a second contract run of them.)"""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    example = Path(__file__).resolve().parents[1] / "examples" / "drivefx-plugin-example"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
+    proc = subprocess.run([sys.executable, "-m", "pytest", *LOAD, "-p", "no:cacheprovider", "-v"],
+                          cwd=example, env=env, capture_output=True, text=True, timeout=600)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out
+    for line in ("drivefx-contract[example_tiny_cnn] PASSED",
+                 "tests/test_example_plugin.py::test_registered_through_entry_point PASSED",
+                 "tests/test_example_plugin.py::test_each_extractor_fits_a_small_features_dim[example_tiny_cnn] PASSED",
+                 "tests/test_example_plugin.py::test_width_option_changes_the_network PASSED"):
+        assert line in out, out
+    assert "4 passed" in out and "nature_cnn" not in out, out

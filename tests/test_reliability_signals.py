@@ -32,6 +32,8 @@ SETS = [
     "train.torch_threads=1",
     "extractor.features_dim=32",
 ]
+
+
 def stop_within_s(quiet_s: float = 10.0) -> float:
     """10 s on a quiet machine; stretched by how oversubscribed the cores are (read when asked).
 
@@ -41,7 +43,6 @@ def stop_within_s(quiet_s: float = 10.0) -> float:
     """
     cores = os.cpu_count() or 1
     return quiet_s * max(1.0, os.getloadavg()[0] / cores)
-
 
 
 def _args(out: Path, steps: int, *extra: str) -> list[str]:
@@ -139,7 +140,8 @@ def test_sigterm_stops_a_real_compare_and_its_env_workers_and_the_rerun_resumes(
     """``kill PID`` reaches the run only: its two SubprocVecEnv workers must end too."""
     out = tmp_path / "study"
     trial = out / "nature_cnn" / "seed_0"
-    args = _args(out, 768, "--set", "train.n_envs=2", "--set", "ppo.n_steps=32")
+    # one periodic evaluation, not one every 64 steps: the rerun trains on to 768 steps
+    args = _args(out, 768, "--set", "train.n_envs=2", "--set", "ppo.n_steps=32", "--set", "eval.freq=384")
     proc = _start(args)
     _wait_training(proc, trial, past=128)
     assert len(_session_pids(proc.pid)) >= 3  # the run and its env workers
