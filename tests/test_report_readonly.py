@@ -110,7 +110,8 @@ def test_missing_baselines_and_costs_are_named_with_the_command(tiny_copy, monke
 
 
 def test_the_committed_studys_report_twice_is_byte_identical(tmp_path, monkeypatch):
-    """`drivefx report results/paper-cpu` twice: the same report.md and report.json."""
+    """`drivefx report results/paper-cpu` twice: the same report.md and report.json, and, from
+    the small files alone, the committed report's statistics."""
     from click.testing import CliRunner
 
     from drivefx_core.cli.main import cli
@@ -124,4 +125,7 @@ def test_the_committed_studys_report_twice_is_byte_identical(tmp_path, monkeypat
         outs.append(_report_bytes(copy))
     assert outs[0] == outs[1]
     rec = json.loads(outs[0][1])
+    committed = json.loads((COMMITTED / "report" / "report.json").read_text())
+    for key in ("metrics", "baselines", "seed_power", "trials"):
+        assert rec[key] == committed[key], key
     assert all("missing" in c and "command" in c for c in rec["cost"].values())  # planned before costs were recorded

@@ -125,14 +125,3 @@ def test_the_committed_page_equals_the_committed_study():
     assert (COMMITTED / "study.json").is_file(), "results/paper-cpu is the committed results study"
     assert stale_blocks(PAGE, COMMITTED) == [], (
         "docs/results.md is out of date: python benchmarks/results_page.py results/paper-cpu docs/results.md")
-
-
-def test_the_committed_report_rebuilds_from_the_committed_files(tmp_path):
-    """`drivefx report results/paper-cpu` from the small files alone gives the committed statistics."""
-    copy = tmp_path / "paper-cpu"
-    shutil.copytree(COMMITTED, copy, ignore=shutil.ignore_patterns("report"))
-    build_report(copy, media=False, latency_reps=1)
-    old = json.loads((COMMITTED / "report" / "report.json").read_text())
-    new = json.loads((copy / "report" / "report.json").read_text())
-    for key in ("metrics", "baselines", "seed_power", "trials"):
-        assert new[key] == old[key], key
