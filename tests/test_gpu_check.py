@@ -30,17 +30,19 @@ def test_script_skips_clearly_without_cuda(tmp_path):
 
 
 def test_steps_are_recorded_ok_failed_timeout_and_not_run(tmp_path):
-    chk = gpu_check.Check("cpu", budget=60, work=tmp_path, log_path=tmp_path / "log")
+    # every limit a quarter of its nominal value (the slow step: 4 s; the shortest a step may
+    # be given: 3.75 s), so the test waits seconds, not the minutes a device check would
+    chk = gpu_check.Check("cpu", budget=60, work=tmp_path, log_path=tmp_path / "log", scale=0.25)
     py = sys.executable
     ok = chk.run("ok", [py, "-c", "print('hello')"], 30)
     bad = chk.run("bad", [py, "-c", "import sys; print('line 1'); print('boom'); sys.exit(3)"], 30)
     t0 = time.monotonic()
     slow = chk.run("slow", [py, "-c", "import time; print('started', flush=True); time.sleep(60)"], 16)
-    assert time.monotonic() - t0 < 40  # killed at its limit, not waited for
+    assert time.monotonic() - t0 < 15  # killed at its limit, not waited for
     assert (ok["status"], ok["rc"]) == ("ok", 0)
     assert bad["status"] == "failed" and bad["reason"] == "exit status 3" and bad["tail"][-1] == "boom"
-    assert slow["status"] == "timeout" and slow["tail"] == ["started"]
-    chk.deadline = time.monotonic() + 10  # the budget nearly spent: the next step does not start
+    assert slow["status"] == "timeout" and slow["tail"] == ["started"] and slow["limit_s"] == 4
+    chk.deadline = time.monotonic() + 8  # the budget nearly spent (3 s after the 5 s margin): not started
     late = chk.run("late", [py, "-c", "print(1)"], 30)
     assert late["status"] == "not run" and "budget" in late["reason"]
     assert [s["name"] for s in chk.steps] == ["ok", "bad", "slow", "late"]
@@ -49,12 +51,12 @@ def test_steps_are_recorded_ok_failed_timeout_and_not_run(tmp_path):
 
 def test_a_killed_step_returns_even_if_another_session_holds_its_pipe(tmp_path):
     """Ray starts its daemons in sessions of their own; they must not hang the check."""
-    chk = gpu_check.Check("cpu", budget=120, work=tmp_path, log_path=tmp_path / "log")
-    code = ("import subprocess, time; subprocess.Popen(['setsid', 'sleep', '40']); "
+    chk = gpu_check.Check("cpu", budget=120, work=tmp_path, log_path=tmp_path / "log", scale=0.25)
+    code = ("import subprocess, time; subprocess.Popen(['setsid', 'sleep', '25']); "
             "print('started', flush=True); time.sleep(60)")
     t0 = time.monotonic()
-    rec = chk.run("held", [sys.executable, "-c", code], 15)
-    assert time.monotonic() - t0 < 39  # before the grandchild's sleep ends
+    rec = chk.run("held", [sys.executable, "-c", code], 16)  # killed after 4 s
+    assert time.monotonic() - t0 < 24  # before the grandchild's sleep ends
     assert rec["status"] == "timeout"
 
 
