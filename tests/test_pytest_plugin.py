@@ -10,6 +10,9 @@ from __future__ import annotations
 
 import importlib.metadata as md
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -160,10 +163,6 @@ def test_the_example_plugins_own_suite_passes_from_its_own_folder():
     ``drivefx_contract = "auto"`` adds the contract test, and the fixture follows the example's
     own extractor only. (drivefx's suite does not collect that folder itself: from drivefx's
     root the fixture would follow drivefx's own 17 built-ins, a second contract run of them.)"""
-    import subprocess
-    import sys
-    from pathlib import Path
-
     example = Path(__file__).resolve().parents[1] / "examples" / "drivefx-plugin-example"
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST_")}
     proc = subprocess.run([sys.executable, "-m", "pytest", *LOAD, "-p", "no:cacheprovider", "-v"],
