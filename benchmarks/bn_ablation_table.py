@@ -13,8 +13,8 @@ averaged in.
         --out benchmarks/results/bn_ablation
 
 Once ``benchmarks/finish_issue24.sh`` has replaced results/paper-cpu with the corrected
-study, the pre-correction study it read ``freeze`` from is ``/work/studies/paper-cpu-committed``
-(extracted from git by that script): pass it as ``--committed``.
+study, the pre-correction study it read ``freeze`` from is committed beside it as
+``results/paper-cpu-freeze``: pass that as ``--committed``.
 """
 
 from __future__ import annotations

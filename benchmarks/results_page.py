@@ -37,13 +37,15 @@ from typing import Any
 from drivefx_core.errors import ConfigError
 from drivefx_core.provenance import read_json
 from drivefx_core.report.stats import aggregate
-from drivefx_core.trialfolder import DIAGNOSTICS_FILE, PROGRESS_FILE, UNTRAINED_FILE
+from drivefx_core.trialfolder import DIAGNOSTICS_FILE, PROGRESS_FILE, STATUS_FILE, UNTRAINED_FILE
 
 FOCUS = "sam_msnet"  # the paper's arm: its claims are about this one
 METRIC_NAMES = {"survival_s": "survival (s)", "return": "return"}
 SITTINGS_FILE = "sittings.csv"
-_BLOCK = re.compile(r"(<!-- drivefx:begin (?P<name>[a-z_]+) -->\n)(?P<body>.*?)(<!-- drivefx:end (?P=name) -->)",
-                    re.S)
+# a block's begin marker may name a second study, a folder beside the page's study (the erratum's
+# study before the correction): <!-- drivefx:begin erratum paper-cpu-freeze -->
+_BLOCK = re.compile(r"(?P<begin><!-- drivefx:begin (?P<name>[a-z_]+)(?: (?P<other>[\w.\-]+))? -->\n)(?P<body>.*?)"
+                    r"(?P<end><!-- drivefx:end (?P=name) -->)", re.S)
 
 
 # -- reading the study -----------------------------------------------------------------------
@@ -276,6 +278,41 @@ def block_power(files: StudyFiles) -> str:
     return _table(["metric", "pair", "observed IQM difference", f"{head}: IQM", "mean"], rows)
 
 
+def _focus_claim(files: StudyFiles, metric: str, focus: str = FOCUS) -> tuple[str, list[str]]:
+    """The paper's claim for ``focus`` in ``metric``, read off its P(improvement) intervals: the claim
+    (supported, partly supported, contradicted, not separable, too few seeds) and its reasons."""
+    scored = _scored(files)
+    rank = _ranked(files, metric).index(focus) + 1
+    pairs = [p for p in files.report["metrics"][metric]["probability_of_improvement"] if p["x"] == focus]
+    readings = {p["y"]: _separable(p["ci95"], p["x"], p["y"], _pair_seeds(files, metric, p["x"], p["y"]))
+                for p in pairs}
+    better = [y for y, r in readings.items() if r.startswith(f"yes: {focus}")]
+    worse = [y for y, r in readings.items() if r.startswith("yes:") and not r.startswith(f"yes: {focus}")]
+    unsep = [y for y, r in readings.items() if r == "not separable"]
+    few = [y for y, r in readings.items() if r == "too few seeds"]
+    n = min(files.arm_stats(metric, a)["n_seeds"] for a in scored)
+    if worse:
+        claim = "contradicted"
+    elif better and not unsep and not few:
+        claim = "supported"
+    elif better:
+        claim = "partly supported"
+    elif unsep:
+        claim = f"not separable with {n} seeds"
+    else:
+        claim = "too few finished seeds to tell"
+    parts = [f"rank {rank} of {len(scored)} arms with finished seeds, by IQM"]
+    if better:
+        parts.append("better than " + ", ".join(f"`{y}`" for y in better))
+    if worse:
+        parts.append("worse than " + ", ".join(f"`{y}`" for y in worse))
+    if unsep:
+        parts.append("not separable from " + ", ".join(f"`{y}`" for y in unsep))
+    if few:
+        parts.append("too few seeds against " + ", ".join(f"`{y}`" for y in few))
+    return claim, parts
+
+
 def block_verdict(files: StudyFiles, focus: str = FOCUS) -> str:
     """The paper's from-scratch claim, read off the intervals, and whether the study shows learning."""
     lines = []
@@ -298,34 +335,7 @@ def block_verdict(files: StudyFiles, focus: str = FOCUS) -> str:
                         else "below the study's target of x3."))
     if focus in scored:
         for metric in METRIC_NAMES:
-            rank = _ranked(files, metric).index(focus) + 1
-            pairs = [p for p in files.report["metrics"][metric]["probability_of_improvement"] if p["x"] == focus]
-            readings = {p["y"]: _separable(p["ci95"], p["x"], p["y"], _pair_seeds(files, metric, p["x"], p["y"]))
-                        for p in pairs}
-            better = [y for y, r in readings.items() if r.startswith(f"yes: {focus}")]
-            worse = [y for y, r in readings.items() if r.startswith("yes:") and not r.startswith(f"yes: {focus}")]
-            unsep = [y for y, r in readings.items() if r == "not separable"]
-            few = [y for y, r in readings.items() if r == "too few seeds"]
-            n = min(files.arm_stats(metric, a)["n_seeds"] for a in scored)
-            if worse:
-                claim = "contradicted"
-            elif better and not unsep and not few:
-                claim = "supported"
-            elif better:
-                claim = "partly supported"
-            elif unsep:
-                claim = f"not separable with {n} seeds"
-            else:
-                claim = "too few finished seeds to tell"
-            parts = [f"rank {rank} of {len(scored)} arms with finished seeds, by IQM"]
-            if better:
-                parts.append("better than " + ", ".join(f"`{y}`" for y in better))
-            if worse:
-                parts.append("worse than " + ", ".join(f"`{y}`" for y in worse))
-            if unsep:
-                parts.append("not separable from " + ", ".join(f"`{y}`" for y in unsep))
-            if few:
-                parts.append("too few seeds against " + ", ".join(f"`{y}`" for y in few))
+            claim, parts = _focus_claim(files, metric, focus)
             lines.append(f"- **`{focus}` learns best from scratch, in {METRIC_NAMES[metric]}: {claim}.** "
                          + "; ".join(parts) + " (P(improvement) 95% CIs above).")
     return "\n".join(lines) + "\n"
@@ -540,6 +550,95 @@ def block_learning(files: StudyFiles) -> str:
                           *(label for _, _, label in LEARNING_COLUMNS), "could not learn?"], rows)
 
 
+
+def _device_names(files: StudyFiles) -> list[str]:
+    """The CPUs (or GPUs) the study's finished trials trained on (each trial's status.json)."""
+    names = set()
+    for t in files.report["trials"]:
+        speed = (read_json(files.path / t["folder"] / STATUS_FILE) or {}).get("speed") or {}
+        if t.get("state") == "done" and speed.get("device_name"):
+            names.add(speed["device_name"])
+    return sorted(names)
+
+
+def _provenance(files: StudyFiles) -> str:
+    """Which study, how much of it finished, on which machine, at which code."""
+    done = sum(len(a["seeds_done"]) for a in files.report["arms"])
+    planned = sum(a["seeds_total"] for a in files.report["arms"])
+    commits = (sorted({r["commit"][:7] for r in files.sittings})
+               or [f"drivefx {files.study.get('versions', {}).get('drivefx', '?')}"])
+    return (f"`{files.path.name}`, {done} of {planned} trials finished, on "
+            f"{', '.join(_device_names(files)) or 'an unrecorded device'}, code at {', '.join(commits)}")
+
+
+def _then_now(a: str, b: str) -> str:
+    return a if a == b else f"{a} -> {b}"
+
+
+def block_erratum(files: StudyFiles, before: StudyFiles, focus: str = FOCUS) -> str:
+    """A study against the one it corrects (``before``): every arm's row then and now, each seed's score
+    (the same seeds and races), and the readings of the paper's arm against each other arm."""
+    arms = before.arms + [a for a in files.arms if a not in before.arms]
+    has = {id(s): set(s.arms) for s in (before, files)}
+
+    def stats(s: StudyFiles, metric: str, arm: str) -> dict[str, Any]:
+        return s.arm_stats(metric, arm) if arm in has[id(s)] else {"n_seeds": 0}
+
+    lines = [f"Before: {_provenance(before)}. After: {_provenance(files)}. Same protocol, seeds and evaluation "
+             "races; \"a -> b\" is before -> after, one number where both are equal.\n"]
+    rows = []
+    for arm in arms:
+        cells = [f"`{arm}`"]
+        for metric, digits in (("survival_s", 2), ("return", 1)):
+            a, b = stats(before, metric, arm), stats(files, metric, arm)
+            cells.append(_then_now(*(_ci(x.get("iqm"), digits, n=x["n_seeds"]) if x["n_seeds"] else "no seed"
+                                     for x in (a, b))))
+        gain = []
+        for s in (before, files):
+            vs = s.report.get("baselines", {}).get("improvement_over_untrained", {}).get(arm, {}).get("survival_s")
+            gain.append(_ci({"value": vs.get("difference"), "ci95": vs.get("ci95")}, n=vs.get("n")) if vs else "n/a")
+        cells.append(_then_now(*gain))
+        cells.insert(1, _then_now(str(stats(before, "survival_s", arm)["n_seeds"]),
+                                  str(stats(files, "survival_s", arm)["n_seeds"])))
+        rows.append(cells)
+    lines.append(_table(["arm", "seeds", "survival s, IQM [95% CI]", "return, IQM [95% CI]",
+                         "trained - untrained, s [95% CI]"], rows))
+    seeds = sorted({int(k) for s in (before, files) for arm in arms
+                    for k in stats(s, "survival_s", arm).get("per_seed", {})})
+    rows = []
+    for arm in arms:
+        per = [stats(s, "survival_s", arm).get("per_seed", {}) for s in (before, files)]
+        rows.append([f"`{arm}`", *(f"{_num(per[0].get(str(k)))} -> {_num(per[1].get(str(k)))}" for k in seeds)])
+    lines.append("Each seed's mean survival (s) over the evaluation races, before -> after:\n")
+    lines.append(_table(["arm", *(f"seed {k}" for k in seeds)], rows))
+    if focus in before.arms and focus in files.arms:
+        rows = []
+        for metric in METRIC_NAMES:
+            readings = []
+            for s in (before, files):
+                pairs = {p["y"]: p for p in s.report["metrics"][metric]["probability_of_improvement"]
+                         if p["x"] == focus}
+                readings.append({y: (_ci({"value": p["p_x_better"], "ci95": p["ci95"]},
+                                         n=_pair_seeds(s, metric, focus, y)),
+                                     _separable(p["ci95"], focus, y, _pair_seeds(s, metric, focus, y)))
+                                 for y, p in pairs.items()})
+            for y in [a for a in arms if a != focus]:
+                then, now = (r.get(y, ("n/a", "not an arm")) for r in readings)
+                rows.append([METRIC_NAMES[metric], f"`{focus}` vs `{y}`", f"{then[0]}: {then[1]}",
+                             f"{now[0]}: {now[1]}", "**yes**" if then[1] != now[1] else "no"])
+        lines.append(_table(["metric", "pair", f"P({focus} better), before", "after", "reading changed?"], rows))
+        for metric in METRIC_NAMES:
+            (c0, _), (c1, _) = (_focus_claim(s, metric, focus) for s in (before, files))
+            lines.append(f"- The paper's claim (`{focus}` learns best from scratch), in {METRIC_NAMES[metric]}: "
+                         + (f"{c0}, unchanged." if c0 == c1 else f"**{c0} before, {c1} after.**"))
+    return "\n".join(lines) + "\n"
+
+
+# blocks that compare the study with a second one, named in their begin marker
+PAIRED_BLOCKS: dict[str, Callable[[StudyFiles, StudyFiles], str]] = {
+    "erratum": block_erratum,
+}
+
 BLOCKS: dict[str, Callable[[StudyFiles], str]] = {
     "study": block_study,
     "ranking": block_ranking,
@@ -556,36 +655,60 @@ BLOCKS: dict[str, Callable[[StudyFiles], str]] = {
 
 # -- the page --------------------------------------------------------------------------------
 
-def render_blocks(study: str | Path) -> dict[str, str]:
-    """Every block's text, from the study's committed files."""
+def render_blocks(study: str | Path, before: str | Path | None = None) -> dict[str, str]:
+    """Every block's text, from the study's committed files; with ``before``, the paired blocks too
+    (the erratum: ``study`` against the study ``before`` it corrects)."""
     files = StudyFiles(study)
-    return {name: fn(files) for name, fn in BLOCKS.items()}
+    blocks = {name: fn(files) for name, fn in BLOCKS.items()}
+    if before is not None:
+        other = StudyFiles(before)
+        blocks.update({name: fn(files, other) for name, fn in PAIRED_BLOCKS.items()})
+    return blocks
 
 
-def _page_blocks(text: str) -> dict[str, str]:
-    return {m["name"]: m["body"] for m in _BLOCK.finditer(text)}
+def _page_blocks(text: str) -> dict[str, re.Match]:
+    return {m["name"]: m for m in _BLOCK.finditer(text)}
+
+
+def _wanted(page: Path, have: Mapping[str, re.Match], study: str | Path) -> dict[str, str]:
+    """What each block of the page should read: its own study's, or, for a paired block, against the
+    study its marker names (a folder beside ``study``)."""
+    unknown = sorted(set(have) - set(BLOCKS) - set(PAIRED_BLOCKS))
+    if unknown:
+        raise ConfigError(f"{page}: unknown generated block(s) {', '.join(unknown)}; "
+                          f"known: {', '.join([*BLOCKS, *PAIRED_BLOCKS])}.")
+    files = StudyFiles(study)
+    want = {name: fn(files) for name, fn in BLOCKS.items() if name in have}
+    for name in set(have) & set(PAIRED_BLOCKS):
+        other = have[name]["other"]
+        if not other:
+            raise ConfigError(f"{page}: block {name!r} compares two studies and its marker names no second one; "
+                              f"write <!-- drivefx:begin {name} FOLDER --> with FOLDER a study beside {study}.")
+        other_path = files.path.parent / other
+        if not (other_path / "study.json").is_file():
+            raise ConfigError(f"{page}: block {name!r} compares with {str(other_path)!r}, which is not a study "
+                              f"folder; put that study there (its files are committed) or fix the marker.")
+        want[name] = PAIRED_BLOCKS[name](files, StudyFiles(other_path))
+    return want
 
 
 def stale_blocks(page: str | Path, study: str | Path) -> list[str]:
     """The blocks of ``page`` whose text differs from what the study's files give (empty: in step)."""
     have = _page_blocks(Path(page).read_text(encoding="utf-8"))
-    want = render_blocks(study)
-    unknown = sorted(set(have) - set(want))
-    if unknown:
-        raise ConfigError(f"{page}: unknown generated block(s) {', '.join(unknown)}; "
-                          f"known: {', '.join(BLOCKS)}.")
-    return [name for name in have if have[name] != want[name]]
+    want = _wanted(Path(page), have, study)
+    return [name for name in have if have[name]["body"] != want[name]]
 
 
 def update_page(page: str | Path, study: str | Path) -> list[str]:
     """Rewrite the generated blocks of ``page`` from ``study``; returns the names of those changed."""
     path = Path(page)
     text = path.read_text(encoding="utf-8")
-    want = render_blocks(study)
-    changed = [n for n in stale_blocks(path, study)]
+    have = _page_blocks(text)
+    want = _wanted(path, have, study)
+    changed = [name for name in have if have[name]["body"] != want[name]]
 
     def repl(m: re.Match) -> str:
-        return m.group(1) + want[m["name"]] + m.group(4)
+        return m["begin"] + want[m["name"]] + m["end"]
 
     path.write_text(_BLOCK.sub(repl, text), encoding="utf-8")
     return changed
@@ -619,4 +742,5 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-__all__ = ["BLOCKS", "StudyFiles", "render_blocks", "stale_blocks", "update_page"]
+__all__ = ["BLOCKS", "PAIRED_BLOCKS", "StudyFiles", "block_erratum", "render_blocks", "stale_blocks",
+           "update_page"]

@@ -22,6 +22,7 @@ from benchmarks.results_page import (
     stale_blocks,
     update_page,
 )
+from drivefx_core.errors import ConfigError
 from drivefx_core.report import build_report
 from tests.tiny_studies import EXTRACTORS, REPS
 
@@ -125,3 +126,59 @@ def test_the_committed_page_equals_the_committed_study():
     assert (COMMITTED / "study.json").is_file(), "results/paper-cpu is the committed results study"
     assert stale_blocks(PAGE, COMMITTED) == [], (
         "docs/results.md is out of date: python benchmarks/results_page.py results/paper-cpu docs/results.md")
+
+
+def _corrected_pair(reported, tmp_path):
+    """The tiny study as an 'after', and beside it a copy as the 'before' it corrects, with one seed's
+    score and one P(improvement) interval changed (what a correction changes)."""
+    after = tmp_path / "after"
+    shutil.copytree(reported, after)
+    before = tmp_path / "before"
+    shutil.copytree(reported, before)
+    rep_path = before / "report" / "report.json"
+    rep = json.loads(rep_path.read_text())
+    rep["metrics"]["survival_s"]["arms"]["nature_cnn"]["per_seed"]["0"] = 1.25
+    # in return, the before study separates the pair (as if it had 3 seeds an arm); 2 seeds do not
+    for arm in EXTRACTORS:
+        rep["metrics"]["return"]["arms"][arm]["n_seeds"] = 3
+    for p in rep["metrics"]["return"]["probability_of_improvement"]:
+        if p["x"] == "sam_msnet" and p["y"] == "nature_cnn":
+            p["ci95"] = [0.9, 1.0]
+    rep_path.write_text(json.dumps(rep))
+    return before, after
+
+
+def test_the_erratum_block_sets_each_row_and_reading_before_beside_after(reported, tmp_path):
+    before, after = _corrected_pair(reported, tmp_path)
+    text = render_blocks(after, before=before)["erratum"]
+    rep = json.loads((reported / "report" / "report.json").read_text())
+    for arm in EXTRACTORS:  # unchanged rows: one number, not "a -> a"
+        iqm = rep["metrics"]["survival_s"]["arms"][arm]["iqm"]["value"]
+        assert f"| `{arm}` | 2 | {iqm:,.2f} (too few seeds for a CI) |" in text, text
+    after_seed0 = rep["metrics"]["survival_s"]["arms"]["nature_cnn"]["per_seed"]["0"]
+    assert f"| `nature_cnn` | 1.25 -> {after_seed0:.2f} |" in text
+    assert "`before`, 4 of 4 trials finished" in text and "After: `after`" in text
+    survival = next(ln for ln in text.splitlines() if ln.startswith("| survival (s) | `sam_msnet` vs `nature_cnn`"))
+    assert survival.endswith("too few seeds | no |"), survival  # 2 seeds either side: no reading
+    ret = next(ln for ln in text.splitlines() if ln.startswith("| return | `sam_msnet` vs `nature_cnn`"))
+    assert ": yes: sam_msnet better |" in ret and ret.endswith("too few seeds | **yes** |"), ret
+    assert "learns best from scratch), in survival (s): too few finished seeds to tell, unchanged." in text
+    assert "in return: **supported before, too few finished seeds to tell after.**" in text
+
+
+def test_a_page_names_the_study_its_erratum_compares_with(reported, tmp_path):
+    before, after = _corrected_pair(reported, tmp_path)
+    page = tmp_path / "results.md"
+    page.write_text("Prose.\n<!-- drivefx:begin erratum before -->\nold\n<!-- drivefx:end erratum -->\n"
+                    "<!-- drivefx:begin ranking -->\n<!-- drivefx:end ranking -->\n")
+    assert sorted(stale_blocks(page, after)) == ["erratum", "ranking"]
+    assert sorted(update_page(page, after)) == ["erratum", "ranking"]
+    assert stale_blocks(page, after) == []
+    text = page.read_text()
+    assert "<!-- drivefx:begin erratum before -->\nBefore: `before`" in text and "old" not in text
+    page.write_text(text.replace("drivefx:begin erratum before", "drivefx:begin erratum gone"))
+    with pytest.raises(ConfigError, match="'erratum' compares with .*gone.*not a study folder"):
+        stale_blocks(page, after)
+    page.write_text(text.replace("drivefx:begin erratum before", "drivefx:begin erratum"))
+    with pytest.raises(ConfigError, match="names no second one"):
+        stale_blocks(page, after)
