@@ -11,9 +11,20 @@ The page is prose written by hand around generated blocks::
 ``sittings.csv``, the wall-time log of ``benchmarks/run_results_study.sh``).
 :func:`update_page` rewrites the blocks of a page in place; :func:`stale_blocks` names the
 blocks that no longer match, which is what the test that keeps docs/results.md honest
-checks. The hand-written prose carries no numbers, so nothing on the page can drift from
-the files. Repository tooling, not part of the package: it lives beside the benchmarks whose
-results it also reads (``benchmarks/results/bench_ratios.json``).
+checks. The hand-written prose quotes none of the study's numbers, so none can drift from
+the files (the erratum's prose quotes measurements of its own, each with the command that
+gives it).
+
+A paired block compares the study with a second one, named in its begin marker: a folder
+beside the study (``results/paper-cpu-freeze`` for ``results/paper-cpu``)::
+
+    <!-- drivefx:begin erratum paper-cpu-freeze -->
+
+:func:`block_erratum` sets a corrected study's rows, seeds and readings beside those of the
+study it corrects.
+
+Repository tooling, not part of the package: it lives beside the benchmarks whose results
+it also reads (``benchmarks/results/bench_ratios.json``).
 
 Run it after ``drivefx report`` (and ``drivefx robustness``) of the committed study::
 
