@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -19,6 +20,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from drivefx_core.study.progress import study_progress
 
 SETS = [
     "ppo.n_steps=64",
@@ -129,6 +132,15 @@ def _no_process_left(sid: int, within: float = 10.0) -> list[int]:
     return left
 
 
+def _drivefx_status(out: Path) -> dict:
+    """What ``drivefx status --json`` says of the study ``out``, run beside (or after) its compare."""
+    exe = Path(sys.executable).with_name("drivefx")
+    proc = subprocess.run([str(exe), "status", str(out), "--json"], capture_output=True, text=True,
+                          env=_env(), timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return json.loads(proc.stdout)
+
+
 def _check_interrupted(trial: Path, signame: str) -> dict:
     st = _status(trial)
     assert st["state"] == "interrupted", st
@@ -145,6 +157,11 @@ def test_sigterm_stops_a_real_compare_and_its_env_workers_and_the_rerun_resumes(
     proc = _start(args)
     _wait_training(proc, trial, past=128)
     assert len(_session_pids(proc.pid)) >= 3  # the run and its env workers
+    # what drivefx status reads, beside the run (in this process: the CLI's start-up would outlast
+    # this tiny trial)
+    seen = study_progress(out)
+    assert seen.runner_pid == proc.pid and seen.trials[0].state == "running", seen
+    assert seen.trials[0].timesteps >= 128
     took, err = _stop(proc, signal.SIGTERM, group=False)
     assert took < stop_within_s(), (took, err)
     assert proc.returncode == 128 + signal.SIGTERM, (proc.returncode, err)
@@ -154,12 +171,16 @@ def test_sigterm_stops_a_real_compare_and_its_env_workers_and_the_rerun_resumes(
     assert stopped_at >= 128 and st["timesteps"] == stopped_at
     assert not (out / "study.lock").exists()  # the lock was released
     assert _no_process_left(proc.pid) == []
+    seen = _drivefx_status(out)  # says so, and gives the command that resumes it
+    assert seen["runner_pid"] is None and seen["command"] == f"drivefx {shlex.join(args)}", seen
+    assert seen["trials"][0]["state"] == "interrupted" and seen["trials"][0]["checkpoint"] == stopped_at
     # the same command resumes from the checkpoint written when it was stopped
     rerun = _start(args)
     _, err = rerun.communicate(timeout=240)
     assert rerun.returncode == 0, err
     st = _status(trial)
     assert st["state"] == "done" and st["resumed_from"] == stopped_at and st["attempts"] == 2
+    assert _drivefx_status(out)["counts"]["done"] == 1
 
 
 def test_sighup_to_the_whole_run_stops_it(tmp_path):
@@ -289,6 +310,10 @@ def test_jobs_stop_when_the_run_is_killed_outright(tmp_path):
     assert _no_process_left(proc.pid, within=stop_within_s()) == []
     for trial in trials:
         _check_interrupted(trial, "SIGTERM")
+    # its lock file outlives it, but status (like a rerun) knows that nobody holds it
+    assert (out / "study.lock").exists()
+    seen = _drivefx_status(out)
+    assert seen["runner_pid"] is None and seen["counts"]["interrupted"] == 2, seen
 
 
 def test_sigterm_stops_a_parallel_robustness_run_at_once_and_the_rerun_reuses_its_cells(

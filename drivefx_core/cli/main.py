@@ -58,6 +58,8 @@ COMMANDS: dict[str, tuple[Callable[[], click.Command], str]] = {
               "Run the extractor contract on NAMES (names or fnmatch patterns, e.g. 'sam*'; default all)."),
     "robustness": (lambda: importlib.import_module("drivefx_core.cli.robustness").robustness_command,
                    "Evaluate every finished trial of STUDY on other scenarios and perturbed observations."),
+    "status": (lambda: importlib.import_module("drivefx_core.cli.status").status_command,
+               "Show which trials of STUDY are done, running, interrupted or still to run."),
 }
 
 #: what a stop signal leaves behind, per subcommand (the default: compare's and train's)

@@ -31,10 +31,10 @@ def baselines_command(study: StudyData) -> str:
     the finished trials and plays the baselines at its end)."""
     import shlex
 
-    cmds = [c for c in study.record.get("commands", []) if isinstance(c, dict) and c.get("argv")]
-    argv = [str(a) for a in cmds[-1]["argv"]] if cmds else []
-    if len(argv) > 1 and argv[1] == "compare":
-        return f"rerunning the study's compare (`drivefx {shlex.join(argv[1:])}`)"
+    from drivefx_core.study.record import last_compare_command
+
+    if command := last_compare_command(study.record):
+        return f"rerunning the study's compare (`{command}`)"
     return f"rerunning its `drivefx compare ... --out {shlex.quote(str(study.path))}`"
 
 

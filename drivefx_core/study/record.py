@@ -121,3 +121,14 @@ def write_study_record(plan: StudyPlan) -> dict[str, Any]:
     }
     atomic_write_json(path, record)
     return record
+
+
+def last_compare_command(record: dict[str, Any]) -> str | None:
+    """The last ``drivefx compare`` command that ran the study ``record`` (study.json), as a shell
+    line: rerun it to go on with the study (None: the record holds no compare)."""
+    import shlex
+
+    cmds = [c for c in record.get("commands", []) if isinstance(c, dict) and c.get("argv")]
+    argv = [str(a) for a in cmds[-1]["argv"]] if cmds else []
+    return f"drivefx {shlex.join(argv[1:])}" if len(argv) > 1 and argv[1] == "compare" else None
+

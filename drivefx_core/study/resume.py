@@ -134,6 +134,14 @@ def _recover_study_record(plan: StudyPlan) -> None:
     )
 
 
+def lock_holder(path: Path) -> int | None:
+    """The pid of the drivefx run that holds the study lock ``path`` now (None: no run holds it)."""
+    lock = read_json(path)
+    if isinstance(lock, dict) and _lock_holder_alive(lock, path):
+        return int(lock["pid"])
+    return None
+
+
 def _lock_holder_alive(lock: Mapping[str, Any], path: Path) -> bool:
     """The drivefx run that wrote ``lock`` still runs (same host, pid and start time).
 

@@ -1,0 +1,68 @@
+"""``drivefx status STUDY``: each planned trial's state, read from its folder, and who runs the study.
+
+The finished study is the session's shared tiny one (tests/conftest.py); the states of an
+unfinished study are made in a copy through the trial folder's own writer. Real stops
+(SIGTERM, SIGKILL) and what status says of them are in tests/test_reliability_signals.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+from drivefx_core.study.progress import study_progress
+from drivefx_core.study.resume import study_lock
+from drivefx_core.trialfolder import EVALUATION_FILE, MODEL_FILE, RUNNING, TrialFolder
+from tests.conftest import assert_one_line_error, run_cli
+
+
+def test_a_finished_study_lists_every_trial_done_with_its_survival(tiny_robust_study):
+    proc = run_cli("status", str(tiny_robust_study))
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads((tiny_robust_study / "study.json").read_text())
+    lines = proc.stdout.splitlines()
+    assert lines[0].endswith(f"{len(record['trials'])} trials ({len(record['trials'])} done); not running")
+    for t in record["trials"]:
+        ev = json.loads((tiny_robust_study / t["folder"] / EVALUATION_FILE).read_text())
+        row = next(ln for ln in lines if ln.split()[:3] == [t["label"], str(t["seed"]), "done"])
+        assert f"survival {ev['mean_survival_s']:.2f} s" in row, row
+    assert "rerun" not in proc.stdout  # nothing to go on with
+
+
+def test_an_unfinished_study_says_what_is_interrupted_running_and_to_run(tiny_robust_study, tmp_path):
+    study = tmp_path / "study"
+    shutil.copytree(tiny_robust_study, study)
+    record = json.loads((study / "study.json").read_text())
+    first, second, third = (TrialFolder(study / t["folder"]) for t in record["trials"][:3])
+    # killed while training in the run's own process: status.json still says running
+    for folder in (first, second):
+        status = folder.read_status()
+        status.update(state=RUNNING, phase="training")
+        folder.write_status(status)
+        folder.file(EVALUATION_FILE).unlink()
+        folder.file(MODEL_FILE).unlink(missing_ok=True)
+    shutil.rmtree(third.path)  # planned, never started
+    prog = study_progress(study)
+    states = {t.folder: t.state for t in prog.trials}
+    assert prog.runner_pid is None
+    assert [states[str(f.path.relative_to(study))] for f in (first, second, third)] == \
+        ["interrupted", "interrupted", "to run"]
+    proc = run_cli("status", str(study))
+    assert proc.returncode == 0, proc.stderr
+    assert "(1 done, 2 interrupted, 1 to run); not running" in proc.stdout.splitlines()[0]
+    # made by the Python API, the study records no compare command line: status names the folder
+    assert f"To go on, rerun the study's compare (drivefx compare ... --out {study})" in proc.stdout
+    # while a drivefx run holds the study's lock, the same records mean running
+    with study_lock(study):
+        prog = study_progress(study)
+    assert prog.runner_pid == os.getpid()
+    assert prog.count("running") == 2 and prog.count("to run") == 1
+    summary = json.loads(run_cli("status", str(study), "--json").stdout)
+    assert summary["counts"] == {"done": 1, "running": 0, "interrupted": 2, "failed": 0, "to run": 1,
+                                 "damaged": 0}
+
+
+def test_a_folder_that_is_no_study_is_one_line(tmp_path):
+    assert_one_line_error(run_cli("status", str(tmp_path)), str(tmp_path), "not a study folder", "--out")
+    assert_one_line_error(run_cli("status", ""), "STUDY is empty")
