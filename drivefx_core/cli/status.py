@@ -38,9 +38,11 @@ def _what(t) -> str:
 def status_command(study, as_json):
     """Show which trials of STUDY are done, running, interrupted or still to run.
 
-    It reads the study folder's files only (it writes nothing, holds no lock): safe beside the compare that
-    runs it. Running trials show their steps and the time left at their sitting's pace. A trial recorded as running in a study that no drivefx process runs was interrupted: rerun
-    the study's compare (its command is in STUDY/study.json) and it resumes from its last checkpoint.
+    It reads the study folder's files only (it writes nothing, holds no lock): safe beside
+    the compare that runs it. Running trials show their steps and the time left at their
+    sitting's pace. A trial recorded as running in a study that no drivefx process runs was
+    interrupted: rerun the study's compare (its command is in STUDY/study.json) and it
+    resumes from its last checkpoint.
     """
     from drivefx_core.study.progress import study_progress
 

@@ -1,11 +1,11 @@
 """Where a study folder stands: which trials are done, running, interrupted, failed or still to run.
 
-Read-only: it writes nothing and holds no lock (it asks whether one is held), so it is safe beside the ``drivefx compare``
-that runs the study (``drivefx status STUDY``). Each trial's state comes from its folder's
-records (:class:`~drivefx_core.trialfolder.TrialFolder`); whether it is still running comes
-from the study's lock, as a rerun of ``compare`` would judge it: a trial recorded as running
-in a study that no process runs was interrupted, and its next ``compare`` resumes it from its
-last checkpoint.
+Read-only: it writes nothing and holds no lock (it only asks whether one is held), so it is
+safe beside the ``drivefx compare`` that runs the study (``drivefx status STUDY``). Each
+trial's state comes from its folder's records (:class:`~drivefx_core.trialfolder.TrialFolder`);
+whether it still runs comes from the study's lock, judged as a rerun of ``compare`` judges
+it: a trial recorded as running in a study that no process runs was interrupted, and the
+next ``compare`` resumes it from its last checkpoint.
 """
 
 from __future__ import annotations
@@ -22,7 +22,15 @@ from drivefx_core.provenance import read_csv, read_json
 from drivefx_core.study.folders import LOCK_FILE, STUDY_FILE, is_export
 from drivefx_core.study.record import last_compare_command
 from drivefx_core.study.resume import lock_holder
-from drivefx_core.trialfolder import DONE, FAILED, INTERRUPTED, PROGRESS_FILE, RUNNING, TrialFolder
+from drivefx_core.trialfolder import (
+    DONE,
+    EVALUATION_FILE,
+    FAILED,
+    INTERRUPTED,
+    PROGRESS_FILE,
+    RUNNING,
+    TrialFolder,
+)
 
 #: states of :class:`TrialProgress` beyond status.json's own
 TO_RUN, DAMAGED = "to run", "damaged"
@@ -124,7 +132,7 @@ def _trial(study: Path, rec: Mapping[str, Any], runner: int | None) -> TrialProg
     if state == DONE:
         evaluation = folder.read_evaluation()
         if evaluation is None:
-            return TrialProgress(**base, state=DAMAGED, **common, error="done, but evaluation.json is unreadable")
+            return TrialProgress(**base, state=DAMAGED, **common, error=f"done, but {EVALUATION_FILE} is unreadable")
         return TrialProgress(**base, state=DONE, timesteps=status.get("timesteps"), **common,
                              mean_survival_s=evaluation.get("mean_survival_s"))
     if state == FAILED:
