@@ -30,36 +30,48 @@ def test_a_finished_study_lists_every_trial_done_with_its_survival(tiny_robust_s
     assert "rerun" not in proc.stdout  # nothing to go on with
 
 
+def _train_seconds(folder: TrialFolder) -> float:
+    return folder.read_status()["train_seconds"]
+
+
 def test_an_unfinished_study_says_what_is_interrupted_running_and_to_run(tiny_robust_study, tmp_path):
     study = tmp_path / "study"
     shutil.copytree(tiny_robust_study, study)
     record = json.loads((study / "study.json").read_text())
-    first, second, third = (TrialFolder(study / t["folder"]) for t in record["trials"][:3])
+    folders = {(t["label"], t["seed"]): TrialFolder(study / t["folder"]) for t in record["trials"]}
+    killed, never = folders["nature_cnn", 0], folders["sam_msnet", 0]
     # killed while training in the run's own process: status.json still says running
-    for folder in (first, second):
-        status = folder.read_status()
-        status.update(state=RUNNING, phase="training")
-        folder.write_status(status)
-        folder.file(EVALUATION_FILE).unlink()
-        folder.file(MODEL_FILE).unlink(missing_ok=True)
-    shutil.rmtree(third.path)  # planned, never started
+    status = killed.read_status()
+    status.update(state=RUNNING, phase="training")
+    killed.write_status(status)
+    killed.file(EVALUATION_FILE).unlink()
+    killed.file(MODEL_FILE).unlink(missing_ok=True)
+    shutil.rmtree(never.path)  # planned, never started
     prog = study_progress(study)
-    states = {t.folder: t.state for t in prog.trials}
+    states = {(t.label, t.seed): t.state for t in prog.trials}
     assert prog.runner_pid is None
-    assert [states[str(f.path.relative_to(study))] for f in (first, second, third)] == \
-        ["interrupted", "interrupted", "to run"]
+    assert states == {("nature_cnn", 0): "interrupted", ("nature_cnn", 1): "done",
+                      ("sam_msnet", 0): "to run", ("sam_msnet", 1): "done"}
+    # what is left, at the pace of each arm's finished trial, less what the checkpoint holds
+    steps = [int(p.stem.split("_")[1]) for p in killed.checkpoint_dir.glob("step_*.zip")]
+    held = max(steps, default=0) / status["target_steps"]
+    want = _train_seconds(folders["nature_cnn", 1]) * (1 - held) + _train_seconds(folders["sam_msnet", 1])
+    assert abs(prog.remaining_seconds() - want) < 1e-6
     proc = run_cli("status", str(study))
     assert proc.returncode == 0, proc.stderr
-    assert "(1 done, 2 interrupted, 1 to run); not running" in proc.stdout.splitlines()[0]
+    assert "(2 done, 1 interrupted, 1 to run); not running" in proc.stdout.splitlines()[0]
+    row = next(ln for ln in proc.stdout.splitlines() if ln.split()[:3] == ["nature_cnn", "0", "interrupted"])
+    assert (f"resumes from step {max(steps):,}" if steps else "restarts from step 0") in row, row
+    assert f"About {want / 3600:,.1f} h of training left" in proc.stdout
     # made by the Python API, the study records no compare command line: status names the folder
     assert f"To go on, rerun the study's compare (drivefx compare ... --out {study})" in proc.stdout
     # while a drivefx run holds the study's lock, the same records mean running
     with study_lock(study):
         prog = study_progress(study)
     assert prog.runner_pid == os.getpid()
-    assert prog.count("running") == 2 and prog.count("to run") == 1
+    assert prog.count("running") == 1 and prog.count("to run") == 1
     summary = json.loads(run_cli("status", str(study), "--json").stdout)
-    assert summary["counts"] == {"done": 1, "running": 0, "interrupted": 2, "failed": 0, "to run": 1,
+    assert summary["counts"] == {"done": 2, "running": 0, "interrupted": 1, "failed": 0, "to run": 1,
                                  "damaged": 0}
 
 

@@ -64,6 +64,9 @@ def status_command(study, as_json):
     who = (f"being run by drivefx pid {prog.runner_pid}" if prog.runner_pid is not None
            else "not running")
     notes = []
+    if (left := prog.remaining_seconds()) and any(t.state != "done" for t in prog.trials):
+        notes.append(f"About {left / 3600:,.1f} h of training left, one trial after another (running trials at "
+                     "their pace, the others at their arm's finished trials'); trials side by side share it.")
     if prog.runner_pid is None and any(t.state in ("interrupted", "to run") for t in prog.trials):
         notes.append(f"To go on, rerun the study's compare ({prog.command or 'drivefx compare ... --out ' + study}): "
                      "finished trials are skipped, interrupted ones resume from their last checkpoint.")

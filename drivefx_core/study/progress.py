@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime as dt
 import re
+import statistics
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -74,8 +75,31 @@ class StudyProgress:
     def count(self, state: str) -> int:
         return sum(t.state == state for t in self.trials)
 
+    def remaining_seconds(self) -> float | None:
+        """Training seconds the unfinished trials still need, one after another: a running trial's
+        ETA, and for the others the median training time of their arm's finished trials, less
+        what their checkpoint holds (None: an unfinished trial's arm has no finished trial yet).
+        Trials that run side by side share the time; on a shared machine it is a rough guide."""
+        pace: dict[str, list[float]] = {}
+        for t in self.trials:
+            if t.state == DONE and t.train_seconds:
+                pace.setdefault(t.label, []).append(t.train_seconds)
+        total = 0.0
+        for t in self.trials:
+            if t.state == DONE:
+                continue
+            if t.state == RUNNING and t.eta_seconds is not None:
+                total += t.eta_seconds
+            elif t.label in pace:
+                left = 1 - (t.checkpoint or 0) / t.target_steps if t.target_steps else 1
+                total += statistics.median(pace[t.label]) * max(0.0, left)
+            else:
+                return None
+        return total
+
     def to_json(self) -> dict[str, Any]:
         return {"study": self.path, "runner_pid": self.runner_pid, "command": self.command,
+                "remaining_seconds": self.remaining_seconds(),
                 "counts": {s: self.count(s) for s in (DONE, RUNNING, INTERRUPTED, FAILED, TO_RUN, DAMAGED)},
                 "trials": [asdict(t) for t in self.trials]}
 
