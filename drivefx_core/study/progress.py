@@ -11,7 +11,6 @@ next ``compare`` resumes it from its last checkpoint.
 from __future__ import annotations
 
 import datetime as dt
-import re
 import statistics
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
@@ -23,6 +22,7 @@ from drivefx_core.provenance import read_csv, read_json
 from drivefx_core.study.folders import LOCK_FILE, STUDY_FILE, is_export
 from drivefx_core.study.record import last_compare_command
 from drivefx_core.study.resume import lock_holder
+from drivefx_core.trial import checkpoints
 from drivefx_core.trialfolder import (
     DONE,
     EVALUATION_FILE,
@@ -35,7 +35,6 @@ from drivefx_core.trialfolder import (
 
 #: states of :class:`TrialProgress` beyond status.json's own
 TO_RUN, DAMAGED = "to run", "damaged"
-_CHECKPOINT = re.compile(r"step_(\d+)\.zip$")
 
 
 @dataclass(frozen=True)
@@ -105,8 +104,8 @@ class StudyProgress:
 
 
 def _last_checkpoint(folder: TrialFolder) -> int | None:
-    steps = [int(m[1]) for p in folder.checkpoint_dir.glob("step_*.zip") if (m := _CHECKPOINT.search(p.name))]
-    return max(steps) if steps else None
+    newest = checkpoints(folder.path)
+    return newest[0][0] if newest else None
 
 
 def _live_steps(folder: TrialFolder) -> tuple[int | None, float | None]:
