@@ -537,7 +537,8 @@ def _median_after_warmup(rows: Sequence[Mapping[str, str]], column: str) -> floa
 def block_learning(files: StudyFiles) -> str:
     """Per seed: did it leave its untrained level, and how did its training go (its own logs)."""
     from drivefx_core.report.data import read_csv_rows
-    from drivefx_core.report.diagnostics import WARMUP_UPDATES, learning_flags
+    from drivefx_core.report.diagnostics import WARMUP_UPDATES, first_layer_starved, learning_flags
+    from drivefx_core.signalcheck import MIN_GRADIENT_RATIO
 
     rows = []
     for arm in files.arms:
@@ -551,14 +552,19 @@ def block_learning(files: StudyFiles) -> str:
             for name, column, _ in LEARNING_COLUMNS:
                 v = _median_after_warmup(logs[name], column) if logs[name] else None
                 cells.append("not logged" if v is None else f"{v:.2g}")
+            starved, updates = first_layer_starved(logs[DIAGNOSTICS_FILE])
+            cells.append(f"{starved} of {updates}" if updates else "not logged")
             flags = learning_flags(logs[PROGRESS_FILE], logs[DIAGNOSTICS_FILE])
             rows.append([f"`{arm}`", t["seed"], f"{_num(before)} -> {_num(t.get('mean_survival_s'))}", *cells,
                          "; ".join(flags) or "-"])
     note = (f"Each training column is the median over the seed's PPO updates after the first "
             f"{WARMUP_UPDATES} (`progress.csv`, `diagnostics.csv`); \"not logged\": the trial predates "
-            "drivefx's per-update diagnostics. \"could not learn?\" is the report's learning flags.\n\n")
+            "drivefx's per-update diagnostics. \"first layer starved\": the updates after the first in "
+            f"which the first layer's gradient was below the signal check's {MIN_GRADIENT_RATIO:g} of its "
+            "weights. \"could not learn?\" is the report's learning flags.\n\n")
     return note + _table(["arm", "seed", "survival s: untrained -> trained",
-                          *(label for _, _, label in LEARNING_COLUMNS), "could not learn?"], rows)
+                          *(label for _, _, label in LEARNING_COLUMNS), "first layer starved (updates)",
+                          "could not learn?"], rows)
 
 
 

@@ -67,6 +67,10 @@ def test_every_block_is_computed_from_the_study_files(reported):
         line = next(ln for ln in blocks["learning"].splitlines() if ln.startswith(f"| `{t['label']}` | {t['seed']} |"))
         assert f"{untrained['mean_survival_s']:.2f} -> {t['mean_survival_s']:.2f}" in line, line
         assert f"| {kl:.2g} |" in line, (kl, line)
+        # the updates after the first whose first layer got under the signal check's 1e-5 of its weights
+        diag = list(csv.DictReader((reported / t["folder"] / "diagnostics.csv").open()))[1:]
+        starved = sum(float(r["grad_ratio_first"]) < 1e-5 for r in diag)
+        assert f"| {starved} of {len(diag)} |" in line, (starved, line)
 
 
 def test_robustness_reading_separates_by_interval_and_flags_arms_that_learned_little():

@@ -92,12 +92,18 @@ def learning_flags(ppo: Sequence[Mapping[str, str]], diag: Sequence[Mapping[str,
     if ev and max(ev) <= FLAT_EXPLAINED_VARIANCE:
         flags.append(f"value function explained nothing (explained variance <= {FLAT_EXPLAINED_VARIANCE:g} "
                      f"in all {len(ev)} updates after the first {WARMUP_UPDATES})")
-    grad = [v for _, v in _series(diag, "grad_ratio_first", "timesteps")][1:]
-    dead = sum(1 for v in grad if v < MIN_GRADIENT_RATIO)
-    if grad and 2 * dead >= len(grad):
+    dead, updates = first_layer_starved(diag)
+    if updates and 2 * dead >= updates:
         flags.append(f"first layer got no gradient (grad/weight < {MIN_GRADIENT_RATIO:g} in {dead} of "
-                     f"{len(grad)} updates after the first)")
+                     f"{updates} updates after the first)")
     return flags
+
+
+def first_layer_starved(diag: Sequence[Mapping[str, str]]) -> tuple[int, int]:
+    """In how many of a trial's updates after the first its first layer got a gradient below the
+    signal check's threshold (``MIN_GRADIENT_RATIO`` of its weights), and of how many logged."""
+    grad = [v for _, v in _series(diag, "grad_ratio_first", "timesteps")][1:]
+    return sum(1 for v in grad if v < MIN_GRADIENT_RATIO), len(grad)
 
 
 def diagnostics_record(data: StudyData) -> dict[str, Any]:
@@ -246,5 +252,5 @@ def diagnostics_blocks(rec: Mapping[str, Any] | None) -> list[tuple[Any, ...]]:
     return b
 
 
-__all__ = ["DIAG_COLUMNS", "FLAT_EXPLAINED_VARIANCE", "PPO_COLUMNS", "TAIL", "WARMUP_UPDATES",
+__all__ = ["DIAG_COLUMNS", "FLAT_EXPLAINED_VARIANCE", "first_layer_starved", "PPO_COLUMNS", "TAIL", "WARMUP_UPDATES",
            "diagnostics_blocks", "diagnostics_figure", "diagnostics_record", "learning_flags"]
