@@ -75,6 +75,8 @@ def test_an_unfinished_study_says_what_is_interrupted_running_and_to_run(tiny_ro
                                  "damaged": 0}
 
 
-def test_a_folder_that_is_no_study_is_one_line(tmp_path):
+def test_a_folder_that_is_no_study_is_one_line(tiny_robust_study, tmp_path):
     assert_one_line_error(run_cli("status", str(tmp_path)), str(tmp_path), "not a study folder", "--out")
     assert_one_line_error(run_cli("status", ""), "STUDY is empty")
+    trial = tiny_robust_study / "nature_cnn" / "seed_0"
+    assert_one_line_error(run_cli("status", str(trial)), "is a trial folder (drivefx train)", "status.json")

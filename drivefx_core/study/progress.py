@@ -30,6 +30,7 @@ from drivefx_core.trialfolder import (
     INTERRUPTED,
     PROGRESS_FILE,
     RUNNING,
+    STATUS_FILE,
     TrialFolder,
 )
 
@@ -176,6 +177,9 @@ def study_progress(study: str | Path) -> StudyProgress:
     path = Path(study)
     rec = read_json(path / STUDY_FILE)
     if not isinstance(rec, dict) or not isinstance(rec.get("trials"), list):
+        if TrialFolder(path).read_config() is not None:
+            raise ConfigError(f"{str(path)!r} is a trial folder (drivefx train), not a study; its state is "
+                              f"in its {STATUS_FILE}, and `drivefx train` with the same arguments resumes it.")
         raise ConfigError(f"{str(path)!r} is not a study folder (no readable {STUDY_FILE}); pass the --out "
                           "folder of a drivefx compare.")
     runner = None if is_export(path) else lock_holder(path / LOCK_FILE)
