@@ -567,7 +567,6 @@ def block_learning(files: StudyFiles) -> str:
                           "could not learn?"], rows)
 
 
-
 def _device_names(files: StudyFiles) -> list[str]:
     """The CPUs (or GPUs) the study's finished trials trained on (each trial's status.json)."""
     names = set()
