@@ -128,4 +128,11 @@ def test_the_committed_studys_report_twice_is_byte_identical(tmp_path, monkeypat
     committed = json.loads((COMMITTED / "report" / "report.json").read_text())
     for key in ("metrics", "baselines", "seed_power", "trials"):
         assert rec[key] == committed[key], key
-    assert all("missing" in c and "command" in c for c in rec["cost"].values())  # planned before costs were recorded
+    # an arm whose cost the study recorded at planning has it, as committed; one planned before
+    # drivefx recorded costs (the pre-correction study) says it is missing, with the command
+    recorded = {a["label"]: a.get("cost") for a in json.loads((COMMITTED / "study.json").read_text())["arms"]}
+    for arm, c in rec["cost"].items():
+        if recorded.get(arm):
+            assert c == committed["cost"][arm] and "missing" not in c, arm
+        else:
+            assert "missing" in c and "command" in c, arm

@@ -15,7 +15,9 @@ from pathlib import Path
 import pytest
 
 from benchmarks.results_page import (
+    _BLOCK,
     BLOCKS,
+    PAIRED_BLOCKS,
     _ci,
     _separable,
     render_blocks,
@@ -104,7 +106,13 @@ def test_intervals_from_three_seeds_on():
 def test_update_then_check_and_a_hand_edit_is_caught(reported, tmp_path):
     page = tmp_path / "results.md"
     shutil.copy(PAGE, page)
-    assert set(update_page(page, reported)) <= set(BLOCKS)
+    # the page's paired blocks (the erratum) name a study beside the page's: put one there
+    study = tmp_path / "study"
+    shutil.copytree(reported, study)
+    for other in {m["other"] for m in _BLOCK.finditer(page.read_text()) if m["other"]}:
+        shutil.copytree(reported, tmp_path / other)
+    reported = study
+    assert set(update_page(page, reported)) <= set(BLOCKS) | set(PAIRED_BLOCKS)
     assert stale_blocks(page, reported) == []
     assert update_page(page, reported) == []  # a second run changes nothing
     text = page.read_text()
