@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 
+from drivefx_core.provenance import now_iso
 from drivefx_core.study.progress import study_progress
 from drivefx_core.study.resume import study_lock
 from drivefx_core.trialfolder import EVALUATION_FILE, MODEL_FILE, RUNNING, TrialFolder
@@ -65,11 +66,15 @@ def test_an_unfinished_study_says_what_is_interrupted_running_and_to_run(tiny_ro
     assert f"About {want / 3600:,.1f} h of training left" in proc.stdout
     # made by the Python API, the study records no compare command line: status names the folder
     assert f"To go on, rerun the study's compare (drivefx compare ... --out {study})" in proc.stdout
-    # while a drivefx run holds the study's lock, the same records mean running
+    # while a drivefx run holds the study's lock, a trial it (re)started is running; one that still
+    # says running from an earlier run, which this run has not reached again, is interrupted
     with study_lock(study):
-        prog = study_progress(study)
-    assert prog.runner_pid == os.getpid()
-    assert prog.count("running") == 1 and prog.count("to run") == 1
+        for started, state in ((now_iso(), "running"), ("2026-01-01T00:00:00+00:00", "interrupted")):
+            killed.write_status({**status, "started": started})
+            prog = study_progress(study)
+            assert prog.runner_pid == os.getpid()
+            assert [t.state for t in prog.trials if (t.label, t.seed) == ("nature_cnn", 0)] == [state], started
+            assert prog.count("to run") == 1
     summary = json.loads(run_cli("status", str(study), "--json").stdout)
     assert summary["counts"] == {"done": 2, "running": 0, "interrupted": 1, "failed": 0, "to run": 1,
                                  "damaged": 0}

@@ -10,6 +10,7 @@ next ``compare`` resumes it from its last checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import statistics
 from collections.abc import Mapping
@@ -143,7 +144,20 @@ def _eta(status: Mapping[str, Any], steps: int | None, written: float | None) ->
     return max(0.0, (target - steps) * elapsed / (steps - start))
 
 
-def _trial(study: Path, rec: Mapping[str, Any], runner: int | None) -> TrialProgress:
+#: clock skew allowed between the host that locked the study and one that runs its trial (Ray)
+CLOCK_SKEW_S = 60.0
+
+
+def _started_by(status: Mapping[str, Any], since: float | None) -> bool:
+    """The trial (re)started after the study's current run took its lock: that run runs it. A
+    status.json still saying running from before is a trial the run has not reached again."""
+    if since is None:
+        return True
+    started = _seconds_since(status.get("started"), since)  # lock time - trial start, in seconds
+    return started is None or started <= CLOCK_SKEW_S
+
+
+def _trial(study: Path, rec: Mapping[str, Any], runner: int | None, since: float | None = None) -> TrialProgress:
     folder = TrialFolder(study / rec["folder"])
     base = {"label": rec.get("label") or rec.get("extractor"), "seed": rec.get("seed"), "folder": rec["folder"]}
     if not folder.path.is_dir():
@@ -162,7 +176,7 @@ def _trial(study: Path, rec: Mapping[str, Any], runner: int | None) -> TrialProg
     if state == FAILED:
         return TrialProgress(**base, state=FAILED, timesteps=status.get("timesteps"), **common,
                              error=status.get("error"))
-    if state == RUNNING and runner is not None:
+    if state == RUNNING and runner is not None and _started_by(status, since):
         steps, written = _live_steps(folder)
         steps = max(s for s in (steps, status.get("timesteps"), 0) if s is not None)
         return TrialProgress(**base, state=RUNNING, timesteps=steps, **common, eta_seconds=_eta(status, steps, written))
@@ -183,7 +197,12 @@ def study_progress(study: str | Path) -> StudyProgress:
         raise ConfigError(f"{str(path)!r} is not a study folder (no readable {STUDY_FILE}); pass the --out "
                           "folder of a drivefx compare.")
     runner = None if is_export(path) else lock_holder(path / LOCK_FILE)
-    trials = [_trial(path, t, runner) for t in rec["trials"] if isinstance(t, dict) and t.get("folder")]
+    lock = read_json(path / LOCK_FILE) if runner is not None else None
+    since = None
+    if isinstance(lock, dict):
+        with contextlib.suppress(TypeError, ValueError):
+            since = dt.datetime.fromisoformat(str(lock.get("since"))).timestamp()
+    trials = [_trial(path, t, runner, since) for t in rec["trials"] if isinstance(t, dict) and t.get("folder")]
     return StudyProgress(path=str(path), trials=trials, runner_pid=runner, command=last_compare_command(rec))
 
 
