@@ -180,12 +180,14 @@ def block_study(files: StudyFiles) -> str:
     ]
     if files.sittings:
         total = sum(float(r["wall_s"]) for r in files.sittings)
-        commits = sorted({r["commit"][:7] for r in files.sittings})
+        commits = _commits(files)
         first = min(r["start"] for r in files.sittings)
         last = max(r["last_seen"] for r in files.sittings)
         lines.append(f"- Wall time: **{_hours(total)}** in {len(files.sittings)} sitting(s) on the 2-core "
                      f"machine, {first} to {last}, code at commit {', '.join(commits)} "
                      f"(`{SITTINGS_FILE}`: one row per sitting).")
+    elif _commits(files):
+        lines.append(f"- Code at commit {', '.join(_commits(files))}.")
     versions = st.get("versions", {})
     lines.append("- Versions: " + ", ".join(f"{k} {versions[k]}" for k in
                                             ("torch", "stable_baselines3", "highway_env", "drivefx")
@@ -577,12 +579,20 @@ def _device_names(files: StudyFiles) -> list[str]:
     return sorted(names)
 
 
+def _commits(files: StudyFiles) -> list[str]:
+    """The short commits the study's code ran at: its sittings' log, else what its trials
+    recorded (``versions.json``'s ``drivefx_commit``), else none."""
+    if files.sittings:
+        return sorted({r["commit"][:7] for r in files.sittings})
+    recorded = files.report.get("versions", {}).get("drivefx_commit", [])
+    return sorted({c[:7] + ("-dirty" if c.endswith("-dirty") else "") for c in recorded if c != "none"})
+
+
 def _provenance(files: StudyFiles) -> str:
     """Which study, how much of it finished, on which machine, at which code."""
     done = sum(len(a["seeds_done"]) for a in files.report["arms"])
     planned = sum(a["seeds_total"] for a in files.report["arms"])
-    commits = (sorted({r["commit"][:7] for r in files.sittings})
-               or [f"drivefx {files.study.get('versions', {}).get('drivefx', '?')}"])
+    commits = _commits(files) or [f"drivefx {files.study.get('versions', {}).get('drivefx', '?')}"]
     return (f"`{files.path.name}`, {done} of {planned} trials finished, on "
             f"{', '.join(_device_names(files)) or 'an unrecorded device'}, code at {', '.join(commits)}")
 

@@ -17,9 +17,11 @@ import os
 import platform
 import shlex
 import socket
+import subprocess
 import sys
 import tempfile
 from collections.abc import Mapping, Sequence
+from functools import cache
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -63,8 +65,44 @@ def cpu_description() -> str:
         return "unknown"
 
 
+@cache
+def source_commit() -> str | None:
+    """The git commit drivefx's own code runs from, ``"<sha>-dirty"`` with uncommitted edits
+    to tracked files, or ``None`` where it is not a git checkout of drivefx (an installed wheel).
+
+    The version number says which release; this says which code: the difference between two
+    sittings of a study resumed after an edit. Cached: the code a process runs is the code it
+    imported.
+    """
+    return checkout_commit(Path(__file__).resolve().parent)
+
+
+def checkout_commit(package: Path) -> str | None:
+    """:func:`source_commit` of the package folder ``package``: only a checkout whose top level
+    holds this very folder counts, so a virtual environment inside some other repository does
+    not lend drivefx that repository's commit."""
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(package), *args], capture_output=True,
+                                  text=True, timeout=10, check=False)
+        except (OSError, subprocess.SubprocessError):  # no git, a hung file system
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    top = git("rev-parse", "--show-toplevel")
+    if not top or Path(top).resolve() / package.name != package.resolve():
+        return None
+    sha = git("rev-parse", "HEAD")
+    if not sha:  # a repository without a commit yet
+        return None
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    return f"{sha}-dirty" if dirty else sha
+
+
 def versions() -> dict[str, Any]:
-    """Python, library and plugin versions of this process, and its CPU (written to ``versions.json``)."""
+    """Python, library and plugin versions of this process, its CPU and drivefx's git commit
+    (:func:`source_commit`; written to ``versions.json`` and ``study.json``)."""
     out: dict[str, Any] = {
         "python": platform.python_version(),
         "platform": platform.platform(),
@@ -75,6 +113,7 @@ def versions() -> dict[str, Any]:
         out[key] = _dist_version(dist)
     if out["drivefx"] is None:
         out["drivefx"] = __version__
+    out["drivefx_commit"] = source_commit()
     try:
         import torch
 

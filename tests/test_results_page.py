@@ -49,6 +49,15 @@ def test_every_block_is_computed_from_the_study_files(reported):
         assert iqm["ci95"] is not None  # rliable gives one from 2 seeds; the page, like summary.md, does not
         assert f"`{arm}` | 2 | {iqm['value']:,.2f} (too few seeds for a CI)" in blocks["ranking"]
     assert "untrained nature_cnn" in blocks["baselines"] and "lane keeper" in blocks["baselines"]
+    # no sittings log: the commit is the one the trials recorded (none outside a checkout)
+    from drivefx_core.provenance import source_commit
+
+    commit = source_commit()
+    if commit is None:
+        assert "Code at commit" not in blocks["study"]
+    else:
+        short = commit[:7] + ("-dirty" if commit.endswith("-dirty") else "")
+        assert f"- Code at commit {short}." in blocks["study"], blocks["study"]
     assert "`sam_msnet` vs `nature_cnn`" in blocks["improvement"]
     assert "`nature_cnn` vs `sam_msnet`" in blocks["power"]
     assert "sam_msnet` learns best from scratch, in survival" in blocks["verdict"]

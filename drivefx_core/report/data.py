@@ -36,7 +36,7 @@ TRAIN_RETURN_KEY = "rollout/ep_rew_mean"
 #: another CPU trains the same trial to other numbers (trials before drivefx recorded it
 #: have none)
 VERSION_KEYS = ("python", "torch", "torchvision", "stable_baselines3", "highway_env", "gymnasium",
-                "numpy", "drivefx", "timm", "cuda", "cpu")
+                "numpy", "drivefx", "drivefx_commit", "timm", "cuda", "cpu")
 
 
 @dataclass
