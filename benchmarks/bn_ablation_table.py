@@ -9,12 +9,12 @@ rliable as in every drivefx report), the step-0 signal check, and SB3's explaine
 variance and approx KL over the last 10 updates. Unfinished trials are listed, never
 averaged in.
 
-    python benchmarks/bn_ablation_table.py --studies /work/studies --committed results/paper-cpu \
+    python benchmarks/bn_ablation_table.py --studies /work/studies --committed results/paper-cpu-freeze \
         --out benchmarks/results/bn_ablation
 
-Once ``benchmarks/finish_issue24.sh`` has replaced results/paper-cpu with the corrected
-study, the pre-correction study it read ``freeze`` from is committed beside it as
-``results/paper-cpu-freeze``: pass that as ``--committed``.
+``freeze`` is the study as first committed, under the old default: since the correction
+(``benchmarks/finish_issue24.sh``) replaced results/paper-cpu, it is committed beside it as
+``results/paper-cpu-freeze``.
 """
 
 from __future__ import annotations
@@ -52,7 +52,8 @@ def _end(rows: list[dict], key: str, tail: int = 10) -> float | None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--studies", default="/work/studies", help="folder of bn-<mode>-<extractor> studies")
-    ap.add_argument("--committed", default="results/paper-cpu", help="the study whose arms are 'freeze'")
+    ap.add_argument("--committed", default="results/paper-cpu-freeze",
+                    help="the study whose arms are 'freeze'")
     ap.add_argument("--fix", default="/work/studies/paper-cpu-fix",
                     help="the correction study (group arms without a bn-group-<extractor> folder)")
     ap.add_argument("--seeds", type=int, default=3, help="seeds per mode (0..K-1)")
