@@ -37,8 +37,8 @@ COLUMNS = (*KEYS, "state_sha256")
 
 def _run_class():
     try:  # drivefx after the trial package split
-        from drivefx_core.trial.attempt import Attempt
-        return Attempt
+        from drivefx_core.trial.attempt import _TrialRun
+        return _TrialRun
     except ImportError:  # the pinned code of the correction study (f2441b7)
         from drivefx_core.trial import _TrialRun
         return _TrialRun

@@ -19,6 +19,8 @@ from typing import Any
 from drivefx_core.errors import first_line
 from drivefx_core.provenance import atomic_write_json, read_json
 from drivefx_core.report.data import ArmData, StudyData, TrialData, load_study
+from drivefx_core.runtime.machine import threads
+from drivefx_core.trialfolder import TrialFolder
 
 MEDIA_DIR = "media"
 MEDIA_FILE = "media.json"
@@ -62,7 +64,10 @@ def _replay(study: StudyData, out: Path, log: Callable[[str], None]) -> tuple[di
             ep_seed = int(ev.get("seeds", [cfg.get("eval", {}).get("first_seed", 1_000_000)])[0])
             deterministic = bool(ev.get("deterministic", cfg.get("eval", {}).get("deterministic", True)))
             model = load_model(t.model_path)
-            ep = play_episode(model, cfg, ep_seed, deterministic)
+            # the trial's own thread count: with another, some kernels round otherwise and the
+            # replayed race is not the one evaluation.json recorded
+            with threads(TrialFolder(t.folder).torch_threads()):
+                ep = play_episode(model, cfg, ep_seed, deterministic)
             rec: dict[str, Any] = {
                 "trial": t.rel_folder, "model_seed": t.seed, "episode_seed": ep_seed,
                 "deterministic": deterministic, "steps": ep.steps, "return": ep.episode_return,

@@ -117,7 +117,11 @@ def _fill(job: TrialJob, trial: TrialRun, seeds: list[int], envs: dict[str, Any]
             if model is None:
                 import torch
 
-                torch.set_num_threads(max(1, int(job.torch_threads)))
+                # the trial's own thread count where it recorded one: GroupNorm's CPU kernel, for
+                # one, rounds with another count otherwise, and a trained policy's races
+                # amplify that (an in-distribution cell evaluated anew would not be
+                # evaluation.json's); the job's share of the cores otherwise
+                torch.set_num_threads(TrialFolder(job.run).torch_threads() or max(1, int(job.torch_threads)))
                 model = load_model(trial)
             ev = evaluate_trial(trial, c, seeds, model, envs)
             ev_dict = ev.to_dict()

@@ -259,6 +259,10 @@ class _TrialRun:
         spec, cfg = self.spec, self.cfg
         check_device(cfg.ppo.device)  # on the machine that trains: no silent CPU fallback
         self.out.mkdir(parents=True, exist_ok=True)
+        if cfg.train.torch_threads:  # before versions.json records the count the trial runs with
+            import torch
+
+            torch.set_num_threads(cfg.train.torch_threads)
         self.write_static_files()
         prev = self.status
         self.status = {
@@ -287,10 +291,6 @@ class _TrialRun:
         # (train() does, and overwrites these, when it starts from scratch)
         self.status.update({k: prev[k] for k in STEP0_RECORDS if k in prev})
         self.write_status()
-        if cfg.train.torch_threads:
-            import torch
-
-            torch.set_num_threads(cfg.train.torch_threads)
         # before the model's first allocation, so every activation map is reused
         apply_allocator(cfg.train.allocator)
 

@@ -38,6 +38,7 @@ from drivefx_core.trialfolder.names import (
     RUNNING,
     STATUS_FILE,
     UNTRAINED_FILE,
+    VERSIONS_FILE,
 )
 
 #: what a rerun of compare does about each damaged file of a finished trial
@@ -108,6 +109,22 @@ class TrialFolder:
     def read_untrained(self) -> dict[str, Any] | None:
         value = read_json(self.path / UNTRAINED_FILE)
         return value if isinstance(value, dict) else None
+
+    def torch_threads(self) -> int | None:
+        """The torch intra-op thread count the trial trained and evaluated with: ``train.torch_threads``
+        of its config when set (the trial sets it), else the count its ``versions.json`` recorded,
+        else ``None`` (not recorded).
+
+        A replay of its policy must use the same count to reproduce ``evaluation.json``: some
+        CPU kernels (GroupNorm's, for one) reduce in an order that depends on it, and a trained
+        policy's races amplify the last-bit difference (docs/reproducing-the-paper.md).
+        """
+        meta = self.read_config() or {}
+        set_by_config = (meta.get("config", {}).get("train") or {}).get("torch_threads")
+        if isinstance(set_by_config, int) and set_by_config > 0:
+            return set_by_config
+        recorded = (read_json(self.path / VERSIONS_FILE) or {}).get("torch_threads")
+        return recorded if isinstance(recorded, int) and recorded > 0 else None
 
     def check(self, *, model: bool = True) -> TrialCheck:
         """The finished-state check of :func:`~drivefx_core.trialfolder.checks.check_trial`."""
