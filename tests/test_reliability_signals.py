@@ -148,6 +148,14 @@ def _check_interrupted(trial: Path, signame: str) -> dict:
     return st
 
 
+def _progress_rows(trial: Path) -> list[dict[str, str]]:
+    """progress.csv's rows that logged the training time (rows are only ever appended)."""
+    import csv
+
+    with (trial / "progress.csv").open(newline="") as fh:
+        return [r for r in csv.DictReader(fh) if r.get("time/train_seconds")]
+
+
 def test_sigterm_stops_a_real_compare_and_its_env_workers_and_the_rerun_resumes(tmp_path):
     """``kill PID`` reaches the run only: its two SubprocVecEnv workers must end too."""
     out = tmp_path / "study"
@@ -162,6 +170,9 @@ def test_sigterm_stops_a_real_compare_and_its_env_workers_and_the_rerun_resumes(
     seen = study_progress(out)
     assert seen.runner_pid == proc.pid and seen.trials[0].state == "running", seen
     assert seen.trials[0].timesteps >= 128
+    live = seen.trials[0].train_seconds  # the training time so far: progress.csv's latest row, not
+    logged = {float(r["time/train_seconds"]) for r in _progress_rows(trial)}  # the last checkpoint's
+    assert live is not None and live > 0 and live in logged, (live, sorted(logged))
     took, err = _stop(proc, signal.SIGTERM, group=False)
     assert took < stop_within_s(), (took, err)
     assert proc.returncode == 128 + signal.SIGTERM, (proc.returncode, err)
@@ -180,6 +191,7 @@ def test_sigterm_stops_a_real_compare_and_its_env_workers_and_the_rerun_resumes(
     assert rerun.returncode == 0, err
     st = _status(trial)
     assert st["state"] == "done" and st["resumed_from"] == stopped_at and st["attempts"] == 2
+    assert st["train_seconds"] > live  # both attempts' training, the live reading's included
     assert _drivefx_status(out)["counts"]["done"] == 1
 
 

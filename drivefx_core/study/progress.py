@@ -32,6 +32,7 @@ from drivefx_core.trialfolder import (
     PROGRESS_FILE,
     RUNNING,
     STATUS_FILE,
+    TRAIN_SECONDS_KEY,
     TrialFolder,
 )
 
@@ -110,20 +111,26 @@ def _last_checkpoint(folder: TrialFolder) -> int | None:
     return newest[0][0] if newest else None
 
 
-def _live_steps(folder: TrialFolder) -> tuple[int | None, float | None]:
-    """The steps in progress.csv's last complete row, and when that file was last written."""
+def _live_steps(folder: TrialFolder) -> tuple[int | None, float | None, float | None]:
+    """The steps and training seconds in progress.csv's last complete row (the seconds: None for a
+    trial from before drivefx logged them), and when that file was last written."""
     path = folder.file(PROGRESS_FILE)
     try:
         _, rows = read_csv(path)
         mtime = path.stat().st_mtime
     except (OSError, ValueError):
-        return None, None
+        return None, None, None
     for row in reversed(rows):
         try:
-            return int(float(row["time/total_timesteps"])), mtime
+            steps = int(float(row["time/total_timesteps"]))
         except (KeyError, TypeError, ValueError):
             continue
-    return None, mtime
+        try:
+            seconds = float(row[TRAIN_SECONDS_KEY])
+        except (KeyError, TypeError, ValueError):
+            seconds = None
+        return steps, seconds, mtime
+    return None, None, mtime
 
 
 def _seconds_since(iso: Any, until: float) -> float | None:
@@ -177,8 +184,10 @@ def _trial(study: Path, rec: Mapping[str, Any], runner: int | None, since: float
         return TrialProgress(**base, state=FAILED, timesteps=status.get("timesteps"), **common,
                              error=status.get("error"))
     if state == RUNNING and runner is not None and _started_by(status, since):
-        steps, written = _live_steps(folder)
+        steps, seconds, written = _live_steps(folder)
         steps = max(s for s in (steps, status.get("timesteps"), 0) if s is not None)
+        if seconds is not None:  # live: its training time at its last logged rollout
+            common["train_seconds"] = seconds
         return TrialProgress(**base, state=RUNNING, timesteps=steps, **common, eta_seconds=_eta(status, steps, written))
     if state in (RUNNING, INTERRUPTED):  # recorded as running, but nobody runs the study: interrupted
         return TrialProgress(**base, state=INTERRUPTED, timesteps=checkpoint or 0, **common)

@@ -18,6 +18,7 @@ from drivefx_core.evaluation import Evaluation, evaluate
 from drivefx_core.progress import RichProgressCallback, evaluating
 from drivefx_core.trial.csvlogs import step_of
 from drivefx_core.trial.results import checkpoints
+from drivefx_core.trialfolder import TRAIN_SECONDS_KEY
 
 
 class TrainingRun(Protocol):
@@ -72,6 +73,9 @@ class AtomicCheckpoint(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         self.consistent = None  # the update that follows changes the weights step by step
+        # the trial's training time so far (periodic evaluation excluded, earlier attempts
+        # included): progress.csv's row of this rollout, which `drivefx status` reads live
+        self.logger.record(TRAIN_SECONDS_KEY, round(self.clock.train_seconds(), 3))
 
     def _on_step(self) -> bool:
         return True

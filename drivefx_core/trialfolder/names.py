@@ -35,6 +35,9 @@ SMALL_FILES: tuple[str, ...] = (
     CONFIG_FILE, VERSIONS_FILE, STATUS_FILE, COMMAND_FILE, EVALUATION_FILE, UNTRAINED_FILE,
     EVAL_CURVE_FILE, PROGRESS_FILE, ERROR_FILE, DIAGNOSTICS_FILE, DIAGNOSTICS_LAYERS_FILE,
 )
+#: progress.csv's column of the trial's training seconds so far (periodic evaluation excluded,
+#: earlier attempts included), one value per rollout: what `drivefx status` shows live
+TRAIN_SECONDS_KEY = "time/train_seconds"
 #: status.json states
 RUNNING, DONE, FAILED, INTERRUPTED = "running", "done", "failed", "interrupted"
 
@@ -42,6 +45,7 @@ __all__ = [
     "CHECKPOINT_DIR", "COMMAND_FILE", "CONFIG_FILE", "DAMAGED_DIR", "DIAGNOSTICS_FILE",
     "DIAGNOSTICS_LAYERS_FILE", "DONE", "ERROR_FILE",
     "EVALUATION_FILE", "EVAL_CURVE_FILE", "FAILED", "INTERRUPTED", "MODEL_FILE", "PROGRESS_BEFORE_FILE",
-    "PROGRESS_FILE", "RUNNING", "SMALL_FILES", "STATUS_FILE", "TRIAL_FILE_NAMES", "UNTRAINED_FILE",
+    "PROGRESS_FILE", "RUNNING", "SMALL_FILES", "STATUS_FILE", "TRAIN_SECONDS_KEY", "TRIAL_FILE_NAMES",
+    "UNTRAINED_FILE",
     "VERSIONS_FILE",
 ]
