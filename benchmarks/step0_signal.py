@@ -35,21 +35,15 @@ KEYS = ("spread_acting", "spread_learning", "feature_scale", "min_gradient_ratio
 COLUMNS = (*KEYS, "state_sha256")
 
 
-def _run_class():
-    try:  # drivefx after the trial package split
-        from drivefx_core.trial.attempt import _TrialRun
-        return _TrialRun
-    except ImportError:  # the pinned code of the correction study (f2441b7)
-        from drivefx_core.trial import _TrialRun
-        return _TrialRun
-
-
-def _train_env_seed():
+def _trial_api():
+    """(the attempt class, TrialSpec, train_env_seed) of the drivefx code on the path: the trial
+    package of today, or the single module of the correction study's pinned code (f2441b7)."""
     try:
-        from drivefx_core.trial.attempt import train_env_seed
+        from drivefx_core.trial.attempt import _TrialRun, train_env_seed
+        from drivefx_core.trial.spec import TrialSpec
     except ImportError:
-        from drivefx_core.trial import train_env_seed
-    return train_env_seed
+        from drivefx_core.trial import TrialSpec, _TrialRun, train_env_seed
+    return _TrialRun, TrialSpec, train_env_seed
 
 
 def state_hash(policy) -> str:
@@ -64,21 +58,23 @@ def state_hash(policy) -> str:
     return h.hexdigest()[:16]
 
 
-def _measure(cfg_rec: dict, torch, env_options, make_vec_env) -> dict:
+def _measure(cfg_rec: dict) -> dict:
     """The signal check's numbers on the step-0 network of the trial whose ``config.json`` is ``cfg_rec``."""
-    try:
-        from drivefx_core.trial.spec import TrialSpec
-    except ImportError:
-        from drivefx_core.trial import TrialSpec
+    import torch
+
+    from drivefx_core.evaluation import env_options
+    from drivefx_core.scenarios import make_vec_env
+
+    run_class, TrialSpec, train_env_seed = _trial_api()  # noqa: N806  (a class)
     with tempfile.TemporaryDirectory(prefix="drivefx-step0-") as tmp:
         spec = TrialSpec(extractor=cfg_rec["extractor"], extractor_kwargs=cfg_rec["extractor_kwargs"],
                          seed=int(cfg_rec["seed"]), out=tmp, config=cfg_rec["config"])
-        run = _run_class()(spec)
+        run = run_class(spec)
         torch.set_num_threads(int(run.cfg.train.torch_threads or 1))
         opts = env_options(run.cfg.env.stack_size, run.cfg.env.config)
         if hasattr(run.cfg.train, "vec_env"):  # older code has one kind of vectorised env
             opts["vec_env"] = run.cfg.train.vec_env
-        vec_env = make_vec_env(run.scenario, run.cfg.train.n_envs, seed=_train_env_seed()(spec.seed), **opts)
+        vec_env = make_vec_env(run.scenario, run.cfg.train.n_envs, seed=train_env_seed(spec.seed), **opts)
         try:
             model, resumed_from, _ = run.build_or_load(vec_env)
             assert resumed_from is None, "a throw-away folder has no checkpoint"
@@ -99,11 +95,6 @@ def main() -> None:
                     help="rebuild every trial, also those that recorded their numbers (default: "
                          "those without, and one recorded trial per arm as the rebuild's check)")
     args = ap.parse_args()
-    import torch
-
-    from drivefx_core.evaluation import env_options
-    from drivefx_core.scenarios import make_vec_env
-
     rec = json.loads((args.study / "study.json").read_text())
     rows, checked_arms = [], set()
     for t in rec["trials"]:
@@ -115,7 +106,7 @@ def main() -> None:
             rows.append({"trial": t["folder"], "recorded": recorded, "rebuilt": None})
             continue
         cfg_rec = json.loads((folder / "config.json").read_text())
-        rebuilt = _measure(cfg_rec, torch, env_options, make_vec_env)
+        rebuilt = _measure(cfg_rec)
         if recorded:
             checked_arms.add(arm)
         rows.append({"trial": t["folder"], "recorded": recorded, "rebuilt": rebuilt})
